@@ -1,0 +1,19 @@
+"""Builds the C++ extension replay_ext._rank_heap; everything else is in pyproject.toml."""
+import sys
+
+from pybind11.setup_helpers import Pybind11Extension
+from setuptools import setup
+
+extra_compile_args = [] if sys.platform == "win32" else ["-Wall", "-Wextra", "-O3"]
+
+setup(
+    ext_modules=[
+        Pybind11Extension(
+            "replay_ext._rank_heap",
+            sources=["replay_ext/bindings.cpp"],
+            include_dirs=["replay_ext"],
+            cxx_std=17,
+            extra_compile_args=extra_compile_args,
+        )
+    ],
+)
