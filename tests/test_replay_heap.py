@@ -1,0 +1,196 @@
+"""replay_ext.RankBasedHeap as a data structure: heap order, position map, differential tests
+against the pure-Python models in reference_rank_heap.py, max priority, re-add, pickling."""
+import copy
+import pickle
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from reference_rank_heap import PyRankHeap, SortedReference, sort_key
+from replay_ext import RankBasedHeap
+
+
+def assert_valid_heap(heap):
+    """Every parent comes before its children; position() agrees with the array."""
+    ids, priorities = heap.heap_ids(), heap.heap_priorities()
+    assert len(ids) == len(priorities) == len(heap)
+    for slot in range(1, len(ids)):
+        parent = (slot - 1) // 2
+        assert sort_key(priorities[parent], ids[parent]) < sort_key(priorities[slot], ids[slot])
+    for slot, transition_id in enumerate(ids):
+        assert heap.position(int(transition_id)) == slot
+        assert heap.priority(int(transition_id)) == priorities[slot]
+    absent = set(range(heap.capacity)) - set(ids.tolist())
+    assert all(heap.position(i) == -1 for i in absent)
+
+
+def assert_same_as_python(heap, model):
+    assert heap.heap_ids().tolist() == [entry[1] for entry in model.heap]
+    assert heap.heap_priorities().tolist() == [entry[0] for entry in model.heap]
+
+
+def run_random_ops(seed, capacity=64, steps=400):
+    """Random add / update / sort on the C++ heap and both Python models, checked each step."""
+    rng = np.random.default_rng(seed)
+    heap, model = RankBasedHeap(capacity, batch_size=4), PyRankHeap(capacity)
+    reference = SortedReference()
+    for _ in range(steps):
+        op = rng.integers(10)
+        if op < 4 or len(heap) == 0:
+            transition_id = int(rng.integers(capacity))
+            for structure in (heap, model, reference):
+                structure.add(transition_id)
+        elif op < 9:
+            present = heap.heap_ids()
+            ids = rng.choice(present, size=int(rng.integers(1, 6)))
+            td_errors = rng.normal(size=len(ids)) * rng.choice([1.0, 0.0])  # zeros make ties
+            for structure in (heap, model, reference):
+                structure.update(ids, td_errors)
+        else:
+            heap.sort()
+            model.sort()
+            assert heap.heap_ids().tolist() == reference.sorted_ids()
+        assert_same_as_python(heap, model)
+        assert heap.max_priority == reference.max_priority
+    assert_valid_heap(heap)
+    heap.sort()
+    assert heap.heap_ids().tolist() == reference.sorted_ids()
+
+
+def test_hand_computed_sift_sequence():
+    heap = RankBasedHeap(10, batch_size=2)
+    for transition_id in range(4):
+        heap.add(transition_id)
+    # All at priority 1.0: ties by id -> [0, 1, 2, 3].
+    assert heap.heap_ids().tolist() == [0, 1, 2, 3]
+    heap.update(np.array([0, 1, 2, 3]), np.array([0.1, -0.5, 0.3, 2.0]))
+    # 0 -> 0.1 sinks past 1 and 3: [1, 3, 2, 0]; 1 -> 0.5 sinks past 2: [2, 3, 1, 0];
+    # 2 -> 0.3 sinks past 3 only (0 has 0.1): [3, 2, 1, 0]; 3 -> 2.0 stays at the root.
+    assert heap.heap_ids().tolist() == [3, 2, 1, 0]
+    assert heap.heap_priorities().tolist() == [2.0, 0.3, 0.5, 0.1]  # a heap, not sorted
+    heap.sort()
+    assert heap.heap_ids().tolist() == [3, 1, 2, 0]
+    assert [heap.position(i) for i in range(5)] == [3, 1, 2, 0, -1]
+
+
+def test_ties_break_by_smaller_id():
+    heap = RankBasedHeap(8, batch_size=1)
+    for transition_id in (5, 2, 7, 0):
+        heap.add(transition_id)
+    heap.sort()
+    assert heap.heap_ids().tolist() == [0, 2, 5, 7]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_random_ops_match_python_models(seed):
+    run_random_ops(seed)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    ops=st.lists(
+        st.one_of(
+            st.tuples(st.just("add"), st.integers(0, 19)),
+            st.tuples(st.just("update"), st.integers(0, 19), st.floats(-1e6, 1e6)),
+            st.tuples(st.just("sort")),
+        ),
+        max_size=60,
+    )
+)
+def test_hypothesis_op_sequences(ops):
+    heap, model, reference = RankBasedHeap(20, batch_size=1), PyRankHeap(20), SortedReference()
+    for op in ops:
+        if op[0] == "add":
+            for structure in (heap, model, reference):
+                structure.add(op[1])
+        elif op[0] == "update" and heap.position(op[1]) >= 0:
+            for structure in (heap, model, reference):
+                structure.update([op[1]], [op[2]])
+        elif op[0] == "sort":
+            heap.sort()
+            model.sort()
+            assert heap.heap_ids().tolist() == reference.sorted_ids()
+        assert_same_as_python(heap, model)
+    assert_valid_heap(heap)
+    assert heap.max_priority == reference.max_priority
+
+
+def test_max_priority():
+    heap = RankBasedHeap(10, batch_size=1)
+    assert heap.max_priority == 1.0  # empty
+    heap.add(0)
+    heap.add(1)
+    heap.update([0, 1], [-4.0, 0.5])
+    assert heap.max_priority == 4.0
+    heap.add(2)
+    assert heap.priority(2) == 4.0
+    heap.update([0, 2], [0.25, 0.0])
+    assert heap.max_priority == 0.5  # the current maximum, not the largest ever seen
+
+
+def test_re_add_existing_id_gets_max_priority():
+    heap = RankBasedHeap(10, batch_size=1)
+    for transition_id in range(6):
+        heap.add(transition_id)
+    heap.update(np.arange(6), np.array([6.0, 5.0, 4.0, 3.0, 2.0, 1.0]))
+    heap.sort()
+    assert heap.position(5) == 5
+    heap.add(5)  # ring-buffer overwrite of slot 5
+    assert len(heap) == 6
+    assert heap.priority(5) == 6.0
+    # Sifts up past id 2 (priority 4.0) to slot 2; it ties with id 0 at the root, 0 < 5 stays.
+    assert heap.position(5) == 2 and heap.position(2) == 5
+    assert_valid_heap(heap)
+
+
+def test_update_with_repeated_id_keeps_last_value():
+    heap = RankBasedHeap(4, batch_size=1)
+    heap.add(0)
+    heap.update([0, 0], [3.0, -2.0])
+    assert heap.priority(0) == 2.0
+
+
+def test_sort_of_large_heap_is_sorted():
+    rng = np.random.default_rng(3)
+    heap = RankBasedHeap(5000, batch_size=32)
+    for transition_id in range(5000):
+        heap.add(transition_id)
+    td_errors = rng.exponential(size=5000).round(2)  # many ties
+    heap.update(np.arange(5000), td_errors)
+    heap.sort()
+    expected = sorted(range(5000), key=lambda i: sort_key(abs(td_errors[i]), i))
+    assert heap.heap_ids().tolist() == expected
+    assert_valid_heap(heap)
+
+
+def pickle_round_trip(heap):
+    return pickle.loads(pickle.dumps(heap))
+
+
+@pytest.mark.parametrize("duplicate", [pickle_round_trip, copy.deepcopy])
+def test_copies_give_identical_future_samples(duplicate):
+    heap = RankBasedHeap(100, alpha=0.6, batch_size=8, seed=11)
+    for transition_id in range(100):
+        heap.add(transition_id)
+    heap.update(np.arange(100), np.linspace(-2.0, 3.0, 100))
+    heap.sample(0.4)  # advance the RNG so the copy must carry its state
+    clone = duplicate(heap)
+    assert (clone.capacity, clone.alpha, clone.batch_size) == (100, 0.6, 8)
+    assert clone.heap_ids().tolist() == heap.heap_ids().tolist()
+    for _ in range(5):
+        ids, weights, ranks = heap.sample(0.5, return_ranks=True)
+        clone_ids, clone_weights, clone_ranks = clone.sample(0.5, return_ranks=True)
+        assert ids.tolist() == clone_ids.tolist() and ranks.tolist() == clone_ranks.tolist()
+        assert weights.tolist() == clone_weights.tolist()
+        heap.update(ids, weights - 0.5)
+        clone.update(ids, weights - 0.5)
+    assert clone.heap_priorities().tolist() == heap.heap_priorities().tolist()
+
+
+def test_pickle_of_empty_heap():
+    clone = pickle.loads(pickle.dumps(RankBasedHeap(5, batch_size=2)))
+    assert len(clone) == 0 and clone.max_priority == 1.0
+    clone.add(4)
+    assert clone.heap_ids().tolist() == [4]
