@@ -1,0 +1,961 @@
+"""DQN Racer: a Deep Q-Network learns to drive a pseudo-3D racing car from pixels.
+
+One readable script, in the order of the Methods section of "Deep Reinforcement Learning for
+Simulated Autonomous Vehicle Control" (Yu, Palefsky-Smith, Bedi; CS231n): the Q-learning error
+(eqs. 1-3), the Nature CNN of Figure 1, experience replay, the target network, Double DQN (4),
+the loss (5), prioritized replay with TD errors (6); then the training loop, checkpoints and
+evaluation. Search for "(4)" to find equation (4).
+
+    python dqn_racer.py                                   # train with the default settings
+    python dqn_racer.py --help                            # every option of the paper is a flag
+    python dqn_racer.py --resume runs/NAME                # continue a stopped run exactly
+    python dqn_racer.py --eval runs/NAME/best.pt --episodes 10 --seed 3 --json summary.json
+"""
+import argparse
+import collections
+import copy
+import csv
+import dataclasses
+import json
+import os
+import pickle
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+
+def arg(default, help, choices=None):
+    """A dataclass field that carries its command-line help (and allowed values)."""
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+@dataclass
+class Args:
+    """All settings of a run. Defaults: the paper's best configuration (reward R2, 3 actions, RGB,
+    history 1, RMSProp lr 1e-4) with Double DQN and the true Huber loss, on Racer-v0.
+
+    Four defaults differ from the paper on purpose, because the default run is 300,000 steps:
+    - eps_decay_steps 150,000 and eps_end 0.05 (paper: 1 -> 0.1 over 500,000): with the paper's
+      schedule a 300k-step run still acts randomly 46% of the time at its end;
+    - target_period 2,000 updates (paper: 10,000): the paper's value copies the target net only
+      7 times in 300k steps (one copy per 40,000 agent steps), so the targets barely move;
+    - learning_starts 20,000 (paper: 50,000): one sixth of a 300k run spent on random play is a lot;
+    - replay_size 100,000 frames (paper: 300,000): 100k RGB 84x84 frames are 2.1 GB, so a run fits
+      in 4 GB of RAM; 300k frames (6.35 GB) still work with --replay-size 300000.
+    The paper's values: --eps-end 0.1 --eps-decay-steps 500000 --target-period 10000
+    --learning-starts 50000 --replay-size 300000.
+    """
+
+    # run
+    run_name: str = arg("", "name of the run folder runs/<name> (default: racer_s<seed>_<time>)")
+    runs_dir: str = arg("runs", "folder that holds the runs")
+    seed: int = arg(1, "seed of the agent, the network and the env (same seed -> same run on CPU)")
+    device: str = arg("auto", "torch device: auto (cuda if available), cpu or cuda",
+                      ["auto", "cpu", "cuda"])
+    threads: int = arg(0, "torch CPU threads (0: one per core)")
+    total_steps: int = arg(300_000, "agent steps to train for (one agent step = 4 game frames)")
+    checkpoint_every: int = arg(50_000, "save a checkpoint every this many agent steps")
+    tensorboard: bool = arg(False, "also write TensorBoard scalars (needs the tensorboard package)")
+    resume: str = arg("", "continue the stopped run in this folder (runs/<name>) exactly")
+    # environment
+    env_id: str = arg("Racer-v0", "Gymnasium id", ["Racer-v0", "RacerTraffic-v0"])
+    track: str = arg("v2", "track", ["v2", "v4", "easy", "straight", "random"])
+    traffic: int = arg(0, "number of traffic cars")
+    reward: str = arg("R2", "reward function of the paper: R1 (eq. 8), R2 (eq. 9) or another of "
+                      "sim.rewards.REWARDS")
+    action_set: str = arg("3", "actions: 3 (faster + left/right/straight) or 9 (all keys)",
+                          ["3", "9"])
+    obs_mode: str = arg("rgb", "observation: rgb (3 channels) or gray (1 channel)", ["rgb", "gray"])
+    obs_size: int = arg(84, "observation width and height in pixels (the paper: 84)")
+    history: int = arg(1, "frames stacked into one state (the paper: 4 with gray, then 1 with rgb)",
+                       [1, 4])
+    x_bound: float = arg(0.8, "the episode ends when |x| exceeds this (road edges at +-1)")
+    max_episode_steps: int = arg(5_000, "truncate an episode after this many agent steps "
+                                 "(the paper had no limit; truncation bootstraps, see (3))")
+    # Q-learning (eqs. 1-6)
+    gamma: float = arg(0.99, "discount factor gamma of eq. (1)")
+    double: bool = arg(True, "Double DQN targets, eq. (4) (off: the DQN target, eq. (3))")
+    double_bug: bool = arg(False, "reproduce the original project's Double DQN bug: argmax of the "
+                           "online Q on s instead of s' (spec B7)")
+    loss: str = arg("huber", "huber: true Huber loss (delta 1); paper: min(|x|, x^2) of eq. (5)",
+                    ["huber", "paper"])
+    prioritized: bool = arg(False, "rank-based prioritized replay (Schaul et al.), priorities from "
+                            "the TD errors of eq. (6)")
+    per_alpha: float = arg(0.7, "prioritized replay: priority exponent alpha")
+    per_beta0: float = arg(0.5, "prioritized replay: importance exponent beta, annealed to 1")
+    per_sort_every: int = arg(100_000, "prioritized replay: re-sort the heap every this many "
+                              "agent steps (Schaul et al.: 1,000,000)")
+    # training
+    replay_size: int = arg(100_000, "replay capacity in transitions (one stored frame each)")
+    batch_size: int = arg(32, "minibatch size")
+    learning_starts: int = arg(20_000, "uniformly random steps that fill the replay before "
+                               "learning (the paper: 50,000)")
+    train_frequency: int = arg(4, "one gradient update every this many agent steps")
+    target_period: int = arg(2_000, "copy the online net to the target net every this many "
+                             "gradient updates, C (the paper: 10,000)")
+    eps_start: float = arg(1.0, "exploration epsilon at step 0")
+    eps_end: float = arg(0.05, "final exploration epsilon (the paper: 0.1)")
+    eps_decay_steps: int = arg(150_000, "agent steps over which epsilon falls linearly "
+                               "(the paper: 500,000)")
+    optimizer: str = arg("rmsprop", "update rule", ["rmsprop", "adam", "adagrad"])
+    learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)")
+    rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay")
+    rms_momentum: float = arg(0.95, "RMSProp momentum")
+    rms_eps: float = arg(0.01, "RMSProp epsilon (torch adds it outside the sqrt, TensorFlow "
+                         "inside: 0.01 here is a larger damping than the paper's)")
+    max_grad_norm: float = arg(0.0, "clip the gradient norm to this (0: no clipping)")
+    best_window: int = arg(10, "best.pt: best mean episode reward over this many episodes")
+    # evaluation
+    eval: str = arg("", "evaluate this checkpoint instead of training")
+    episodes: int = arg(10, "evaluation episodes")
+    eval_laps: int = arg(2, "an evaluation episode ends at a crash or after this many laps")
+    random_start_steps: int = arg(10, "evaluation: random actions before the agent drives "
+                                  "(the paper's generalisation test)")
+    json: str = arg("", "evaluation: write the summary to this JSON file")
+    gif: str = arg("", "evaluation: write the first episode as a GIF with Q-values to this file")
+    gif_steps: int = arg(500, "evaluation: at most this many frames in the GIF")
+
+
+# Settings a checkpoint's network depends on; evaluation and --resume must agree with them.
+NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history")
+# Settings that may change when a run is resumed.
+RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_every", "tensorboard")
+
+
+def build_parser():
+    """An argparse parser with one --flag per Args field; bools get --flag / --no-flag."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     argument_default=argparse.SUPPRESS)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        help_text = f"{f.metadata['help']} (default: {f.default})"
+        if f.type is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text)
+        else:
+            parser.add_argument(flag, type=f.type, choices=f.metadata["choices"], help=help_text,
+                                metavar=f.name.upper() if f.metadata["choices"] is None else None)
+    return parser
+
+
+def validate(args):
+    """Raise ValueError naming the first bad setting (argparse already checked the choices)."""
+    import sim.rewards
+
+    positive = ("obs_size", "total_steps", "checkpoint_every", "max_episode_steps", "replay_size",
+                "batch_size", "train_frequency", "target_period", "eps_decay_steps",
+                "per_sort_every", "best_window", "episodes", "eval_laps", "gif_steps")
+    for name in positive:
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("traffic", "learning_starts", "threads", "random_start_steps", "max_grad_norm"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.reward not in sim.rewards.REWARDS:
+        raise ValueError(f"--reward {args.reward!r} is unknown; choose one of "
+                         f"{sorted(sim.rewards.REWARDS)}")
+    if args.obs_size < 36:
+        raise ValueError(f"--obs-size must be >= 36 for the Nature CNN, got {args.obs_size}")
+    if args.batch_size > args.replay_size:
+        raise ValueError(f"--batch-size {args.batch_size} is larger than --replay-size "
+                         f"{args.replay_size}")
+    if args.learning_starts < args.batch_size:
+        raise ValueError(f"--learning-starts must be >= --batch-size ({args.batch_size}) so the "
+                         f"first minibatch can be drawn, got {args.learning_starts}")
+    if args.double and args.double_bug:
+        raise ValueError("--double and --double-bug exclude each other: use --no-double "
+                         "--double-bug for the original project's target")
+    for name in ("gamma", "eps_start", "eps_end", "per_alpha", "per_beta0"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got "
+                             f"{getattr(args, name)}")
+    if args.learning_rate <= 0:
+        raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+
+
+# ---------------------------------------------------------------------------------------------
+# Q-learning: the error of eqs. (1)-(3), Double DQN (4), the loss (5) and the TD error (6).
+# Each takes batched tensors; `terminated` is 1.0 where the episode really ended (a crash or
+# leaving the road). An episode cut off by a time limit (truncated) is NOT terminal: its next
+# state still has a value, so the target bootstraps from it. Hence (1 - terminated), never
+# (1 - done).
+# ---------------------------------------------------------------------------------------------
+
+
+def q_learning_target(rewards, terminated, gamma, next_q_target):
+    """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a').
+
+    next_q_target: (B, A) target-network values Q^(s', .). Eq. (1) is the same with the online
+    net in place of the target net Q^.
+    """
+    return rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values
+
+
+def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
+    """Double DQN target of eq. (4): y = r + gamma (1 - terminated) Q^(s', argmax_a Q(s', a)).
+
+    The ONLINE net selects the action on s' (next_q_online), the TARGET net evaluates it
+    (next_q_target); separating selection from evaluation reduces the overestimation of max.
+    Ties in the argmax go to the lowest action index (torch.argmax).
+    """
+    best_next_action = next_q_online.argmax(dim=1, keepdim=True)
+    next_value = next_q_target.gather(1, best_next_action).squeeze(1)
+    return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_target):
+    """The original project's "double DQN" (spec B7, B16.1), kept for the silent-bug lab.
+
+    Like eq. (4) but the online net's argmax is taken on the CURRENT state s (q_online_s), not on
+    s'. It trains without any error message and simply learns worse values.
+    """
+    wrong_action = q_online_s.argmax(dim=1, keepdim=True)
+    next_value = next_q_target.gather(1, wrong_action).squeeze(1)
+    return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def td_errors(targets, q_taken):
+    """TD error of eq. (6): delta_j = y_j - Q(phi_j, a_j; theta), per sample (B,)."""
+    return targets - q_taken
+
+
+def huber_loss(delta, weights=None):
+    """True Huber loss with threshold 1: 0.5 x^2 for |x| <= 1, |x| - 0.5 beyond; batch mean.
+
+    Its gradient is x inside and sign(x) outside: continuous, bounded by 1. `weights` (B,) are
+    the importance-sampling weights of prioritized replay (None: all 1).
+    """
+    per_sample = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=1.0)
+    if weights is not None:
+        per_sample = per_sample * weights
+    return per_sample.mean()
+
+
+def paper_loss(delta, weights=None):
+    """The paper's loss, eq. (5): min(|x|, x^2); batch mean.
+
+    The original project called it "Huber", but it has no factor 1/2: it equals x^2 for |x| < 1
+    and |x| beyond, so its gradient 2x reaches 2 just below |x| = 1 and jumps down to 1 above it
+    (spec B7). Kept for comparison; `weights` as in huber_loss.
+    """
+    per_sample = torch.minimum(delta.abs(), delta * delta)
+    if weights is not None:
+        per_sample = per_sample * weights
+    return per_sample.mean()
+
+
+def linear_epsilon(step, start, end, decay_steps):
+    """Exploration rate: linear from `start` at step 0 to `end` at `decay_steps`, then constant.
+
+    The original agent forgot to clamp it (spec B16.3): epsilon went below 0.1, and below 0 after
+    ~555k steps.
+    """
+    return end + (start - end) * max(0.0, 1.0 - step / decay_steps)
+
+
+def linear_beta(step, beta0, total_steps):
+    """Prioritized replay's importance exponent: linear from beta0 at step 0 to 1 at total_steps.
+
+    Schaul et al. anneal beta to 1 so the importance weights fully correct the sampling bias by the
+    end of training, when the value estimates matter most.
+    """
+    return min(1.0, beta0 + (1.0 - beta0) * step / total_steps)
+
+
+# ---------------------------------------------------------------------------------------------
+# Figure 1: the Nature CNN (Mnih et al. 2015).
+# ---------------------------------------------------------------------------------------------
+
+
+class QNetwork(nn.Module):
+    """conv 8x8/4 x32 - conv 4x4/2 x64 - conv 3x3/1 x64 - fc 512 - one Q-value per action.
+
+    Input: uint8 states (B, H, W, history*C), channels last like the env's frames, scaled to
+    [0, 1] here. The original fed raw 0-255 values into weights of std 0.1 (spec B16.5); we use
+    PyTorch's default initialisation on scaled inputs.
+    """
+
+    def __init__(self, in_channels, n_actions, obs_size=84):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(in_channels, 32, kernel_size=8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )
+        side = ((obs_size - 8) // 4 + 1 - 4) // 2 + 1 - 2  # 84 -> 20 -> 9 -> 7
+        self.head = nn.Sequential(nn.Linear(64 * side * side, 512), nn.ReLU(),
+                                  nn.Linear(512, n_actions))
+
+    def forward(self, states):
+        x = states.permute(0, 3, 1, 2).float() / 255.0
+        return self.head(self.features(x))
+
+
+def make_network(config, device):
+    """The Q-network for a config dict or Args holding the NETWORK_KEYS."""
+    channels = (3 if config["obs_mode"] == "rgb" else 1) * config["history"]
+    n_actions = int(config["action_set"])
+    return QNetwork(channels, n_actions, config["obs_size"]).to(device)
+
+
+# ---------------------------------------------------------------------------------------------
+# Experience replay. Each frame is stored once, in a ring buffer; a transition is the frame in
+# slot i (s'), the frame before it (s) and the action, reward and terminated flag stored with
+# slot i. Slots flagged episode_start hold the first frame of an episode and no transition.
+# ---------------------------------------------------------------------------------------------
+
+
+class Batch(NamedTuple):
+    states: np.ndarray        # (B, H, W, history*C) uint8
+    actions: np.ndarray       # (B,) int64
+    rewards: np.ndarray       # (B,) float32
+    next_states: np.ndarray   # (B, H, W, history*C) uint8
+    terminated: np.ndarray    # (B,) float32, 1.0 where the episode ended at s'
+    weights: np.ndarray       # (B,) float32 importance weights (all 1 for uniform replay)
+    ids: np.ndarray           # (B,) int64 ring slots of the transitions
+
+
+class UniformReplay:
+    """Ring buffer of frames; samples transitions (s, a, r, s', terminated) uniformly.
+
+    States are rebuilt on sampling by stacking `history` frames, oldest first, along the channel
+    axis. Frames before an episode's first frame are replaced by that first frame (as DQN does).
+    A transition is only sampled while all the frames it needs are still stored: the oldest
+    slots, whose earlier frames the write head has overwritten, are skipped.
+    """
+
+    def __init__(self, capacity, frame_shape, history, seed):
+        self.capacity, self.history = capacity, history
+        self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
+        self.actions = np.zeros(capacity, dtype=np.int64)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.episode_start = np.zeros(capacity, dtype=bool)
+        self.num_added = 0  # frames ever written; frame number k lives in slot k % capacity
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self):
+        return min(self.num_added, self.capacity)
+
+    def add(self, frame, action, reward, terminated, episode_start):
+        """Store the frame reached by `action` (or, with episode_start, an episode's first frame)."""
+        slot = self.num_added % self.capacity
+        self.frames[slot] = frame
+        self.actions[slot], self.rewards[slot] = action, reward
+        self.terminated[slot], self.episode_start[slot] = terminated, episode_start
+        self.num_added += 1
+        return slot
+
+    def _frame_numbers(self, k):
+        """(B, history+1) frame numbers k, k-1, ... with the walk stopped at an episode start.
+
+        Column 0 is s' 's newest frame, column 1 is s 's newest frame. The walk may step below
+        the oldest stored frame; _valid rejects those transitions.
+        """
+        numbers = [k, k - 1]
+        for _ in range(self.history - 1):
+            newest = numbers[-1]
+            numbers.append(np.where(self.episode_start[newest % self.capacity], newest, newest - 1))
+        return np.stack(numbers, axis=1)
+
+    def _valid(self, k):
+        """Whether frame number k (an array) ends a transition whose frames are all stored."""
+        oldest = max(0, self.num_added - self.capacity)
+        stored = (k >= oldest) & (k < self.num_added)
+        starts = self.episode_start[k % self.capacity]
+        return stored & ~starts & (self._frame_numbers(k)[:, -1] >= oldest)
+
+    def _stack(self, numbers):
+        """(B, n) frame numbers, newest first -> (B, H, W, n*C) states, oldest frame first."""
+        frames = self.frames[numbers[:, ::-1] % self.capacity]  # (B, n, H, W, C)
+        batch, n, height, width, channels = frames.shape
+        return frames.transpose(0, 2, 3, 1, 4).reshape(batch, height, width, n * channels)
+
+    def _batch(self, slots, weights):
+        k = self.num_added - 1 - (self.num_added - 1 - slots) % self.capacity  # slot -> number
+        numbers = self._frame_numbers(k)
+        return Batch(self._stack(numbers[:, 1:]), self.actions[slots], self.rewards[slots],
+                     self._stack(numbers[:, :-1]), self.terminated[slots], weights, slots)
+
+    def sample(self, batch_size, beta=None):
+        """batch_size transitions drawn uniformly with replacement (beta is unused here)."""
+        oldest = max(0, self.num_added - self.capacity)
+        k = self.rng.integers(oldest, self.num_added, size=batch_size)
+        for _ in range(1000):
+            bad = ~self._valid(k)
+            if not bad.any():
+                return self._batch(k % self.capacity, np.ones(batch_size, dtype=np.float32))
+            k[bad] = self.rng.integers(oldest, self.num_added, size=int(bad.sum()))
+        raise RuntimeError("the replay holds almost no complete transitions; raise "
+                           "--learning-starts")
+
+    def update_priorities(self, ids, td_errors):
+        """Uniform replay has no priorities."""
+
+    def state_dict(self):
+        """Everything but the frames (saved separately so a 2 GB array is never copied)."""
+        return {name: getattr(self, name) for name in
+                ("actions", "rewards", "terminated", "episode_start", "num_added", "rng")}
+
+    def load_state_dict(self, state, frames):
+        for name, value in state.items():
+            setattr(self, name, value)
+        self.frames = frames
+
+
+class PrioritizedReplay(UniformReplay):
+    """Rank-based prioritized replay (Schaul et al. 2016, appendix B2) with replay_ext's heap.
+
+    Heap ids are ring slots. A new transition gets the current maximum priority (so it is replayed
+    at least once); after each update its priority becomes |TD error| of eq. (6). A slot that no
+    longer holds a complete transition (an episode's first frame, or a frame whose predecessor
+    was overwritten) is found when it is sampled: its priority is set to 0, which moves it to the
+    bottom of the heap, and the batch is drawn again.
+    """
+
+    def __init__(self, capacity, frame_shape, history, seed, alpha, batch_size):
+        from replay_ext import RankBasedHeap
+
+        super().__init__(capacity, frame_shape, history, seed)
+        self.heap = RankBasedHeap(capacity, alpha=alpha, batch_size=batch_size, seed=seed)
+
+    def add(self, frame, action, reward, terminated, episode_start):
+        slot = super().add(frame, action, reward, terminated, episode_start)
+        if not episode_start:
+            self.heap.add(slot)
+        return slot
+
+    def sample(self, batch_size, beta):
+        """One transition from each of batch_size rank segments, with importance weights."""
+        for _ in range(1000):
+            slots, weights = self.heap.sample(beta)
+            k = self.num_added - 1 - (self.num_added - 1 - slots) % self.capacity
+            bad = ~self._valid(k)
+            if not bad.any():
+                return self._batch(slots, weights)
+            self.heap.update(slots[bad], np.zeros(int(bad.sum())))
+        raise RuntimeError("the replay holds almost no complete transitions; raise "
+                           "--learning-starts")
+
+    def update_priorities(self, ids, td_errors):
+        self.heap.update(ids, np.abs(td_errors))
+
+    def state_dict(self):
+        return {**super().state_dict(), "heap": self.heap}
+
+
+def make_replay(args, frame_shape):
+    if args.prioritized:
+        return PrioritizedReplay(args.replay_size, frame_shape, args.history, args.seed,
+                                 args.per_alpha, args.batch_size)
+    return UniformReplay(args.replay_size, frame_shape, args.history, args.seed)
+
+
+class FrameStack:
+    """The agent's current state: the last `history` frames, the first frame repeated at a reset
+    (the same rule the replay uses to rebuild states)."""
+
+    def __init__(self, history):
+        self.frames = collections.deque(maxlen=history)
+
+    def reset(self, frame):
+        self.frames.extend([frame] * self.frames.maxlen)
+
+    def push(self, frame):
+        self.frames.append(frame)
+
+    def state(self):
+        return np.concatenate(self.frames, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Acting and learning.
+# ---------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def q_values(q_net, state, device):
+    """Q(s, .) for one state (H, W, history*C) uint8 -> (A,) float numpy."""
+    return q_net(torch.from_numpy(state).unsqueeze(0).to(device))[0].cpu().numpy()
+
+
+class LearnStats(NamedTuple):
+    loss: float
+    mean_q: float
+    td_errors: np.ndarray
+
+
+def learn(q_net, target_net, optimizer, batch, args, device):
+    """One gradient step on a minibatch: targets (3)/(4), TD errors (6), loss, RMSProp step."""
+    states = torch.from_numpy(batch.states).to(device)
+    next_states = torch.from_numpy(batch.next_states).to(device)
+    actions = torch.from_numpy(batch.actions).to(device)
+    rewards = torch.from_numpy(batch.rewards).to(device)
+    terminated = torch.from_numpy(batch.terminated).to(device)
+
+    q_all = q_net(states)
+    q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+    with torch.no_grad():
+        next_q_target = target_net(next_states)
+        if args.double:
+            targets = double_dqn_target(rewards, terminated, args.gamma, q_net(next_states),
+                                        next_q_target)
+        elif args.double_bug:
+            targets = buggy_double_dqn_target(rewards, terminated, args.gamma, q_all,
+                                              next_q_target)
+        else:
+            targets = q_learning_target(rewards, terminated, args.gamma, next_q_target)
+    delta = td_errors(targets, q_taken)
+    weights = None if not args.prioritized else torch.from_numpy(batch.weights).to(device)
+    loss = (huber_loss if args.loss == "huber" else paper_loss)(delta, weights)
+
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if args.max_grad_norm > 0:
+        nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
+    optimizer.step()
+    return LearnStats(loss.item(), q_all.mean().item(), delta.detach().cpu().numpy())
+
+
+def make_optimizer(args, params):
+    """RMSProp as in the paper (lr 1e-4, decay 0.95, momentum 0.95, eps 0.01), or Adam/Adagrad.
+
+    torch's RMSprop divides by sqrt(mean square) + eps, TensorFlow's by sqrt(mean square + eps):
+    the same eps = 0.01 damps small gradients more in torch.
+    """
+    if args.optimizer == "rmsprop":
+        return torch.optim.RMSprop(params, lr=args.learning_rate, alpha=args.rms_alpha,
+                                   momentum=args.rms_momentum, eps=args.rms_eps)
+    if args.optimizer == "adam":
+        return torch.optim.Adam(params, lr=args.learning_rate)
+    return torch.optim.Adagrad(params, lr=args.learning_rate)
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment, seeding, files.
+# ---------------------------------------------------------------------------------------------
+
+
+def make_env(args, render_mode=None, max_laps=None):
+    import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
+
+    return gym.make(args.env_id, track=args.track, traffic=args.traffic, obs_mode=args.obs_mode,
+                    obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
+                    reward=args.reward, x_bound=args.x_bound, max_steps=args.max_episode_steps,
+                    max_laps=max_laps, render_mode=render_mode)
+
+
+def select_device(name):
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def seed_everything(seed, device, threads):
+    """Seeds python, numpy and torch and asks torch for deterministic kernels."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    if device.type == "cuda":
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+    # On a 2-core laptop the env and the network take turns, so torch may use every core.
+    torch.set_num_threads(threads or os.cpu_count() or 1)
+
+
+def atomic_write(path, write):
+    """Call write(file) on a temporary file, then rename it over `path`: a crash mid-write never
+    leaves a broken file."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def network_config(args):
+    return {key: getattr(args, key) for key in NETWORK_KEYS}
+
+
+def save_weights(path, q_net, args, step):
+    """A small checkpoint for evaluation: the weights plus the config the network was built for."""
+    checkpoint = {"model": q_net.state_dict(),
+                  "config": {**network_config(args), "step": step, "args": dataclasses.asdict(args)}}
+    atomic_write(path, lambda f: torch.save(checkpoint, f))
+
+
+def load_weights(path):
+    """(state_dict, config) from a checkpoint written by save_weights; ValueError if unusable."""
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path!r} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"checkpoint {path!r} cannot be read: {error}") from None
+    if not (isinstance(checkpoint, dict) and "model" in checkpoint and "config" in checkpoint
+            and all(key in checkpoint["config"] for key in NETWORK_KEYS)):
+        raise ValueError(f"checkpoint {path!r} lacks 'model' weights or a 'config' with "
+                         f"{', '.join(NETWORK_KEYS)}")
+    return checkpoint["model"], checkpoint["config"]
+
+
+def check_compatible(saved, given, what):
+    """ValueError if a flag given on the command line contradicts the saved settings."""
+    for key in NETWORK_KEYS:
+        if key in given and given[key] != saved[key]:
+            raise ValueError(f"{what} was trained with --{key.replace('_', '-')} {saved[key]}, "
+                             f"but --{key.replace('_', '-')} {given[key]} was given")
+
+
+# ---------------------------------------------------------------------------------------------
+# Training.
+# ---------------------------------------------------------------------------------------------
+
+METRICS = ("step", "episode", "episode_reward", "rolling_reward", "mean_q", "loss", "epsilon",
+           "turns_completed", "laps", "steps_per_second")
+
+
+class Run:
+    """Everything a stopped run needs to continue exactly (see save_resume_state)."""
+
+    def __init__(self, args, device):
+        self.args = args
+        self.env = make_env(args)
+        frame_shape = self.env.observation_space.shape
+        self.n_actions = self.env.action_space.n
+        self.q_net = make_network(network_config(args), device)
+        self.target_net = copy.deepcopy(self.q_net)
+        self.optimizer = make_optimizer(args, self.q_net.parameters())
+        self.replay = make_replay(args, frame_shape)
+        self.rng = np.random.default_rng(args.seed)  # the agent's own draws (epsilon-greedy)
+        self.stack = FrameStack(args.history)
+        self.step = 0
+        self.updates = 0
+        self.episode = 0
+        self.episode_reward = 0.0
+        self.episode_losses, self.episode_qs = [], []
+        self.rolling = collections.deque(maxlen=1000)  # rewards of the last 1,000 steps
+        self.recent_returns = collections.deque(maxlen=args.best_window)
+        self.best_score = -float("inf")
+        self.metrics_rows = 0
+        self.info = {}
+
+    def start_episode(self, seed=None):
+        obs, self.info = self.env.reset(seed=seed)
+        self.stack.reset(obs)
+        self.replay.add(obs, 0, 0.0, False, episode_start=True)
+        self.episode_reward = 0.0
+        self.episode_losses, self.episode_qs = [], []
+
+
+def save_resume_state(path, run):
+    """The full state: nets, optimizer, replay (frames, then the rest incl. the heap), counters,
+    RNG states and the env itself (pickled mid-episode with its np_random and physics state), so
+    a resumed run continues exactly where it stopped."""
+    state = {name: getattr(run, name) for name in
+             ("step", "updates", "episode", "episode_reward", "episode_losses", "episode_qs",
+              "rolling", "recent_returns", "best_score", "metrics_rows", "info", "rng", "env")}
+    state.update(q_net=run.q_net.state_dict(), target_net=run.target_net.state_dict(),
+                 optimizer=run.optimizer.state_dict(), replay=run.replay.state_dict(),
+                 stack=list(run.stack.frames), python_rng=random.getstate(),
+                 numpy_rng=np.random.get_state(), torch_rng=torch.get_rng_state())
+
+    def write(f):
+        np.save(f, run.replay.frames)  # streamed to disk, never copied in memory
+        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    atomic_write(path, write)
+
+
+def load_resume_state(path, run):
+    with open(path, "rb") as f:
+        frames = np.load(f)
+        state = pickle.load(f)
+    run.q_net.load_state_dict(state.pop("q_net"))
+    run.target_net.load_state_dict(state.pop("target_net"))
+    run.optimizer.load_state_dict(state.pop("optimizer"))
+    run.replay.load_state_dict(state.pop("replay"), frames)
+    run.stack.frames.extend(state.pop("stack"))
+    random.setstate(state.pop("python_rng"))
+    np.random.set_state(state.pop("numpy_rng"))
+    torch.set_rng_state(state.pop("torch_rng"))
+    run.env.close()
+    for name, value in state.items():
+        setattr(run, name, value)
+
+
+def resume_args(args, given):
+    """The settings of the run to resume; only RESUMABLE_KEYS may differ from its config.json."""
+    if not os.path.isfile(os.path.join(args.resume, "resume.state")):
+        raise ValueError(f"--resume {args.resume!r}: no resume.state in that folder")
+    with open(os.path.join(args.resume, "config.json")) as f:
+        saved = json.load(f)
+    for key, value in given.items():
+        if key not in RESUMABLE_KEYS and value != saved[key]:
+            raise ValueError(f"--resume: the run was started with --{key.replace('_', '-')} "
+                             f"{saved[key]}; it cannot change to {value}")
+    return Args(**{**saved, **{key: given[key] for key in RESUMABLE_KEYS if key in given}})
+
+
+def open_run_dir(args):
+    """runs/<name>/ with its config.json (kept as it is when resuming)."""
+    if args.resume:
+        return args, args.resume
+    name = args.run_name or f"racer_s{args.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = os.path.join(args.runs_dir, name)
+    os.makedirs(run_dir, exist_ok=True)
+    args = dataclasses.replace(args, run_name=name)
+    config = json.dumps(dataclasses.asdict(args), indent=2)
+    atomic_write(os.path.join(run_dir, "config.json"), lambda f: f.write(config.encode()))
+    return args, run_dir
+
+
+def open_metrics(run_dir, keep_rows):
+    """metrics.csv, cut back to the rows written before the state being resumed."""
+    path = os.path.join(run_dir, "metrics.csv")
+    rows = []
+    if keep_rows and os.path.isfile(path):
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))[1:keep_rows + 1]
+    f = open(path, "w", newline="")
+    writer = csv.writer(f)
+    writer.writerow(METRICS)
+    writer.writerows(rows)
+    return f, writer
+
+
+def train(args):
+    """The DQN training loop (Mnih et al. 2015, Algorithm 1) with the options of the paper."""
+    args, run_dir = open_run_dir(args)
+    device = select_device(args.device)
+    seed_everything(args.seed, device, args.threads)
+    run = Run(args, device)
+    resume_path = os.path.join(run_dir, "resume.state")
+    if args.resume:
+        load_resume_state(resume_path, run)
+    else:
+        run.start_episode(seed=args.seed)
+    run.q_net.train()
+    run.target_net.requires_grad_(False)
+    metrics_file, metrics = open_metrics(run_dir, run.metrics_rows)
+    writer = None
+    if args.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(run_dir)
+
+    def save_checkpoints():
+        metrics_file.flush()
+        save_weights(os.path.join(run_dir, f"step_{run.step}.pt"), run.q_net, args, run.step)
+        save_weights(os.path.join(run_dir, "last.pt"), run.q_net, args, run.step)
+        save_resume_state(resume_path, run)
+
+    # Ctrl-C only raises a flag; the loop stops between two steps and saves a consistent state.
+    stop = []
+    previous_handler = signal.signal(signal.SIGINT, lambda *_: stop.append(True))
+    progress = tqdm(total=args.total_steps, initial=run.step, unit="step", dynamic_ncols=True,
+                    disable=None)
+    learning_clock = None  # (time, step) when learning started, for the steps/s of the loop
+    last_clock = (time.perf_counter(), run.step)
+    try:
+        while run.step < args.total_steps and not stop:
+            learning = run.step >= args.learning_starts
+            if learning and learning_clock is None:
+                learning_clock = (time.perf_counter(), run.step)
+            # epsilon-greedy; the first learning_starts steps are uniformly random (warm-up)
+            epsilon = linear_epsilon(run.step, args.eps_start, args.eps_end, args.eps_decay_steps)
+            explore = run.rng.random() < epsilon
+            if not learning or explore:
+                action = int(run.rng.integers(run.n_actions))
+            else:
+                action = int(q_values(run.q_net, run.stack.state(), device).argmax())
+
+            obs, reward, terminated, truncated, run.info = run.env.step(action)
+            run.replay.add(obs, action, reward, terminated, episode_start=False)
+            run.stack.push(obs)
+            run.episode_reward += reward
+            run.rolling.append(reward)
+            run.step += 1
+
+            if learning and run.step % args.train_frequency == 0:
+                beta = linear_beta(run.step, args.per_beta0, args.total_steps)
+                batch = run.replay.sample(args.batch_size, beta)
+                stats = learn(run.q_net, run.target_net, run.optimizer, batch, args, device)
+                run.replay.update_priorities(batch.ids, stats.td_errors)
+                run.episode_losses.append(stats.loss)
+                run.episode_qs.append(stats.mean_q)
+                run.updates += 1
+                if run.updates % args.target_period == 0:
+                    run.target_net.load_state_dict(run.q_net.state_dict())
+            if args.prioritized and run.step % args.per_sort_every == 0:
+                run.replay.heap.sort()
+
+            if terminated or truncated:
+                now = time.perf_counter()
+                row = {
+                    "step": run.step, "episode": run.episode,
+                    "episode_reward": round(run.episode_reward, 6),
+                    "rolling_reward": round(float(np.mean(run.rolling)), 6),
+                    "mean_q": round(float(np.mean(run.episode_qs)), 6) if run.episode_qs else "",
+                    "loss": round(float(np.mean(run.episode_losses)), 6)
+                    if run.episode_losses else "",
+                    "epsilon": round(epsilon, 6), "turns_completed": run.info["turns_completed"],
+                    "laps": run.info["lap"],
+                    "steps_per_second": round((run.step - last_clock[1]) / (now - last_clock[0]), 1),
+                }
+                last_clock = (now, run.step)
+                metrics.writerow([row[name] for name in METRICS])
+                run.metrics_rows += 1
+                if writer is not None:
+                    for name in METRICS[2:]:
+                        if row[name] != "":
+                            writer.add_scalar(f"charts/{name}", row[name], run.step)
+                progress.set_postfix(eps=f"{epsilon:.3f}", reward=f"{row['rolling_reward']:.3f}",
+                                     episode=run.episode, refresh=False)
+                run.recent_returns.append(run.episode_reward)
+                # best.pt: the best mean reward of the last best_window episodes while learning.
+                # One episode alone is too noisy (exploration, luck), and the per-step rolling
+                # average rewards speed but not how far the car gets before it crashes.
+                score = float(np.mean(run.recent_returns))
+                if learning and len(run.recent_returns) == args.best_window \
+                        and score > run.best_score:
+                    run.best_score = score
+                    save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
+                run.episode += 1
+                run.start_episode()
+            progress.update(1)
+            if run.step % args.checkpoint_every == 0:
+                save_checkpoints()
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        progress.close()
+    if run.step % args.checkpoint_every != 0:
+        save_checkpoints()
+    if not os.path.isfile(os.path.join(run_dir, "best.pt")):
+        save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
+    metrics_file.close()
+    if writer is not None:
+        writer.close()
+    run.env.close()
+    summary = {"run_dir": run_dir, "step": run.step, "updates": run.updates,
+               "episodes": run.episode, "interrupted": bool(stop)}
+    if learning_clock is not None:
+        seconds = time.perf_counter() - learning_clock[0]
+        summary["learning_steps_per_second"] = (run.step - learning_clock[1]) / max(seconds, 1e-9)
+    if stop:
+        print(f"interrupted: saved the run at step {run.step}; continue with "
+              f"python dqn_racer.py --resume {run_dir}")
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation: greedy driving from random starts (the paper's generalisation test).
+# ---------------------------------------------------------------------------------------------
+
+
+def annotate(frame, qs, action, action_names):
+    """The human view with the Q-values and the chosen action written on it (for the GIF)."""
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    for i, (name, q) in enumerate(zip(action_names, qs)):
+        mark = ">" if i == action else " "
+        draw.text((8, 8 + 12 * i), f"{mark} {name}: {q:+.3f}",
+                  fill=(255, 255, 0) if i == action else (255, 255, 255))
+    return image
+
+
+def evaluate(args, weights):
+    """Drive `episodes` greedy episodes with the checkpoint's weights; print and return
+    per-episode and total results. args holds the checkpoint's NETWORK_KEYS."""
+    device = select_device(args.device)
+    seed_everything(args.seed, device, args.threads)
+    q_net = make_network(network_config(args), device)
+    q_net.load_state_dict(weights)
+    q_net.eval()
+    env = make_env(args, render_mode="rgb_array" if args.gif else None, max_laps=args.eval_laps)
+    action_names = env.unwrapped.action_names
+    stack = FrameStack(args.history)
+    episodes, gif_frames = [], []
+    for episode in range(args.episodes):
+        obs, info = env.reset(seed=args.seed + episode,
+                              options={"random_start_steps": args.random_start_steps})
+        stack.reset(obs)
+        speeds, terminated, truncated = [], False, False
+        while not (terminated or truncated):
+            qs = q_values(q_net, stack.state(), device)
+            action = int(qs.argmax())
+            if args.gif and episode == 0 and len(gif_frames) < args.gif_steps:
+                gif_frames.append(annotate(env.render(), qs, action, action_names))
+            obs, _, terminated, truncated, info = env.step(action)
+            stack.push(obs)
+            speeds.append(info["speed"] / info["max_speed"])
+        episodes.append({"episode": episode, "turns_completed": int(info["turns_completed"]),
+                         "laps": int(info["lap"]), "crashed": bool(terminated),
+                         "distance": float(info["distance"]), "steps": len(speeds),
+                         "mean_speed": float(np.mean(speeds))})
+        print("episode {episode}: turns {turns_completed}, laps {laps}, crashed {crashed}, "
+              "distance {distance:.0f}, mean speed {mean_speed:.3f} of max".format(**episodes[-1]))
+    env.close()
+    total = {"episodes": len(episodes),
+             "turns_completed": sum(e["turns_completed"] for e in episodes),
+             "mean_turns_completed": float(np.mean([e["turns_completed"] for e in episodes])),
+             "laps": sum(e["laps"] for e in episodes),
+             "crashes": sum(e["crashed"] for e in episodes),
+             "distance": float(sum(e["distance"] for e in episodes)),
+             "mean_speed": float(np.mean([e["mean_speed"] for e in episodes]))}
+    print("total: turns {turns_completed} (mean {mean_turns_completed:.2f}), laps {laps}, "
+          "crashes {crashes}/{episodes}, distance {distance:.0f}, mean speed {mean_speed:.3f} "
+          "of max".format(**total))
+    summary = {"checkpoint": args.eval, "config": network_config(args), "seed": args.seed,
+               "random_start_steps": args.random_start_steps, "eval_laps": args.eval_laps,
+               "track": args.track, "traffic": args.traffic, "episodes": episodes, "total": total}
+    if args.json:
+        text = json.dumps(summary, indent=2)
+        atomic_write(args.json, lambda f: f.write(text.encode()))
+    if args.gif:
+        # one agent step is 0.2 s of game time: 200 ms per frame plays in real time
+        gif_frames[0].save(args.gif, save_all=True, append_images=gif_frames[1:], duration=200,
+                           loop=0)
+    return summary
+
+
+def main(argv=None):
+    """Parse and check the command line (bad input: a message and exit code 2), then run."""
+    parser = build_parser()
+    given = vars(parser.parse_args(argv))
+    args = Args(**given)
+    try:
+        validate(args)
+        if args.tensorboard:
+            try:
+                import torch.utils.tensorboard  # noqa: F401
+            except ImportError:
+                raise ValueError("--tensorboard needs the tensorboard package "
+                                 "(pip install tensorboard)") from None
+        if args.eval:
+            weights, saved = load_weights(args.eval)
+            check_compatible(saved, given, f"checkpoint {args.eval!r}")
+            args = dataclasses.replace(args, **{key: saved[key] for key in NETWORK_KEYS})
+        elif args.resume:
+            args = resume_args(args, given)
+    except ValueError as error:
+        parser.error(str(error))
+    return evaluate(args, weights) if args.eval else train(args)
+
+
+if __name__ == "__main__":
+    main()
