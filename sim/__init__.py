@@ -1,0 +1,29 @@
+"""sim: JavaScript Racer in numpy, as Gymnasium environments for deep Q-learning.
+
+Importing the package registers two environments:
+    "Racer-v0"        the paper's final setting: the v2 track (curves only, 4,221 segments),
+                      no cars, no roadside sprites.
+    "RacerTraffic-v0" the v4 track (curves, hills and bumps, 6,705 segments) with its roadside
+                      sprites and 200 cars.
+Both take RacerEnv's keyword arguments (see sim.env.RacerEnv), e.g.
+    gymnasium.make("Racer-v0", obs_mode="gray", max_laps=1)
+
+Modules:
+    sim.track    constants, the segment builder, the layouts and sprite placement (spec A2, A6, A7)
+    sim.physics  PlayerState, Traffic and one physics update in the game's order (spec A5)
+    sim.rewards  the per-frame reward functions R1 and R2 (paper eqs. 7-9) and the code's others
+    sim.render   the numpy renderer (spec A8)
+    sim.sprites  procedural sprite and background bitmaps
+    sim.env      RacerEnv, the Gymnasium environment
+Each module lists its deliberate deviations from JavaScript Racer in its docstring.
+"""
+import gymnasium
+
+from sim.env import RacerEnv
+
+__all__ = ["RacerEnv"]
+
+gymnasium.register("Racer-v0", entry_point="sim.env:RacerEnv",
+                   kwargs={"track": "v2", "traffic": 0, "sprites": False})
+gymnasium.register("RacerTraffic-v0", entry_point="sim.env:RacerEnv",
+                   kwargs={"track": "v4", "traffic": 200, "sprites": True})
