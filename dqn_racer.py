@@ -757,7 +757,6 @@ def train(args):
         writer = SummaryWriter(run_dir)
 
     def save_checkpoints():
-        metrics_file.flush()
         save_weights(os.path.join(run_dir, f"step_{run.step}.pt"), run.q_net, args, run.step)
         save_weights(os.path.join(run_dir, "last.pt"), run.q_net, args, run.step)
         save_resume_state(resume_path, run)
@@ -817,6 +816,7 @@ def train(args):
                 }
                 last_clock = (now, run.step)
                 metrics.writerow([row[name] for name in METRICS])
+                metrics_file.flush()
                 run.metrics_rows += 1
                 if writer is not None:
                     for name in METRICS[2:]:
@@ -838,14 +838,14 @@ def train(args):
             progress.update(1)
             if run.step % args.checkpoint_every == 0:
                 save_checkpoints()
+        if run.step % args.checkpoint_every != 0:
+            save_checkpoints()
+        if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for a best window
+            save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         progress.close()
-    if run.step % args.checkpoint_every != 0:
-        save_checkpoints()
-    if not os.path.isfile(os.path.join(run_dir, "best.pt")):
-        save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
-    metrics_file.close()
+        metrics_file.close()
     if writer is not None:
         writer.close()
     run.env.close()

@@ -1,0 +1,245 @@
+"""dqn_racer.py end to end: a short run's files, exact --resume (also after Ctrl-C), --eval with
+--json and --gif, bad input, and a tiny learning test with known Q-values."""
+import copy
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+# A small, fast setting: 36x36 frames (the smallest the Nature CNN takes), the short "easy" track.
+SMALL = ["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts", "100",
+         "--eps-decay-steps", "200", "--target-period", "10", "--max-episode-steps", "60",
+         "--best-window", "2", "--threads", "1"]
+
+
+def metrics_rows(run_dir):
+    """metrics.csv rows without the wall-clock column (steps/s differs between runs)."""
+    with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [{k: v for k, v in row.items() if k != "steps_per_second"} for row in rows]
+
+
+def train(dqn, tmp_path, name, *flags):
+    return dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--run-name", name, *flags])
+
+
+@pytest.fixture(scope="module")
+def smoke_run(dqn, tmp_path_factory):
+    tmp_path = tmp_path_factory.mktemp("runs")
+    summary = train(dqn, tmp_path, "smoke", "--total-steps", "300", "--checkpoint-every", "150")
+    return tmp_path, summary
+
+
+def test_run_writes_config_metrics_and_checkpoints(dqn, smoke_run):
+    tmp_path, summary = smoke_run
+    run_dir = tmp_path / "smoke"
+    assert summary["step"] == 300 and summary["updates"] == (300 - 100) // 4
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["track"] == "easy" and config["obs_size"] == 36 and config["run_name"] == "smoke"
+    for name in ("step_150.pt", "step_300.pt", "last.pt", "best.pt", "resume.state"):
+        assert (run_dir / name).is_file(), f"a run must write {name}"
+    rows = metrics_rows(run_dir)
+    assert rows, "metrics.csv must hold one row per finished episode"
+    header = list(csv.reader(open(run_dir / "metrics.csv")))[0]
+    assert header == list(dqn.METRICS)
+    steps = [int(row["step"]) for row in rows]
+    assert steps == sorted(steps) and steps[-1] <= 300
+    learning = [row for row in rows if row["loss"] != ""]
+    assert learning and all(np.isfinite(float(row["mean_q"])) for row in learning)
+    assert float(rows[-1]["epsilon"]) == pytest.approx(0.05), "epsilon ends at --eps-end"
+    weights, saved = dqn.load_weights(str(run_dir / "last.pt"))
+    assert saved["obs_size"] == 36 and saved["history"] == 1 and saved["action_set"] == "3"
+
+
+def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
+    """Stopped at step 150 and resumed, a run writes the same metrics as the uninterrupted one."""
+    smoke_dir = smoke_run[0] / "smoke"
+    first = train(dqn, tmp_path, "split", "--total-steps", "150", "--checkpoint-every", "150")
+    assert first["step"] == 150
+    resumed = dqn.main(["--resume", str(tmp_path / "split"), "--total-steps", "300"])
+    assert resumed["step"] == 300 and resumed["updates"] == (300 - 100) // 4, (
+        "--resume must continue from the saved step and update counters")
+    assert metrics_rows(tmp_path / "split") == metrics_rows(smoke_dir), (
+        "a resumed run must reproduce the uninterrupted run exactly (same seed, CPU)")
+    a, _ = dqn.load_weights(str(tmp_path / "split" / "last.pt"))
+    b, _ = dqn.load_weights(str(smoke_dir / "last.pt"))
+    assert all(torch.equal(a[key], b[key]) for key in a), "the final weights must be identical"
+
+
+def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_path):
+    flags = [*SMALL, "--prioritized", "--per-sort-every", "100", "--total-steps", "1500",
+             "--checkpoint-every", "100000", "--runs-dir", str(tmp_path)]
+    reference = dqn.main([*flags, "--run-name", "whole"])
+    script = dqn.__file__
+    process = subprocess.Popen([sys.executable, script, *flags, "--run-name", "stopped"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    metrics = tmp_path / "stopped" / "metrics.csv"
+    deadline = time.time() + 60
+    while time.time() < deadline and process.poll() is None:
+        if metrics.is_file() and len(metrics.read_text().splitlines()) > 3:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 0, f"Ctrl-C must save and exit cleanly; output:\n{output}"
+    if "interrupted" not in output:
+        pytest.skip("the run finished before Ctrl-C arrived (machine too fast for this test)")
+    assert (tmp_path / "stopped" / "resume.state").is_file()
+    resumed = dqn.main(["--resume", str(tmp_path / "stopped")])
+    assert resumed["step"] == reference["step"] == 1500
+    assert metrics_rows(tmp_path / "stopped") == metrics_rows(tmp_path / "whole"), (
+        "after Ctrl-C and --resume the metrics must equal those of an uninterrupted run")
+
+
+def test_eval_json_and_gif(dqn, smoke_run, tmp_path, capsys):
+    checkpoint = str(smoke_run[0] / "smoke" / "best.pt")
+    json_path, gif_path = tmp_path / "summary.json", tmp_path / "drive.gif"
+    summary = dqn.main(["--eval", checkpoint, "--episodes", "2", "--seed", "3", "--track", "easy",
+                        "--eval-laps", "1", "--random-start-steps", "3", "--json", str(json_path),
+                        "--gif", str(gif_path), "--gif-steps", "20", "--threads", "1"])
+    printed = capsys.readouterr().out
+    assert "episode 0:" in printed and "total:" in printed
+    saved = json.loads(json_path.read_text())
+    assert saved == json.loads(json.dumps(summary))
+    assert len(saved["episodes"]) == 2
+    for episode in saved["episodes"]:
+        assert {"turns_completed", "laps", "crashed", "distance", "mean_speed"} <= set(episode)
+        assert episode["crashed"] or episode["laps"] == 1, (
+            "an evaluation episode ends at a crash or after --eval-laps laps")
+    for key in ("turns_completed", "laps", "crashes", "distance", "mean_speed"):
+        assert key in saved["total"], f"the JSON total must report {key}"
+    gif = Image.open(gif_path)
+    assert gif.n_frames == min(20, saved["episodes"][0]["steps"]) and gif.size == (480, 360)
+
+
+def test_eval_loads_a_weights_only_checkpoint(dqn, tmp_path):
+    """A shipped file holds only the weights and a small config (here: gray, history 4)."""
+    config = {"action_set": "3", "obs_mode": "gray", "obs_size": 36, "history": 4}
+    net = dqn.make_network(config, torch.device("cpu"))
+    path = tmp_path / "racer.pt"
+    torch.save({"model": net.state_dict(), "config": config}, path)
+    summary = dqn.main(["--eval", str(path), "--episodes", "1", "--track", "easy",
+                        "--eval-laps", "1", "--threads", "1"])
+    assert summary["config"] == config, "eval must build the network the checkpoint was made for"
+
+
+def run_main(dqn, capsys, argv):
+    with pytest.raises(SystemExit) as exit_info:
+        dqn.main(argv)
+    return exit_info.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--reward", "R7"], "R7"),
+    (["--action-set", "5"], "action-set"),
+    (["--obs-mode", "hsv"], "obs-mode"),
+    (["--optimizer", "sgd"], "optimizer"),
+    (["--loss", "mse"], "loss"),
+    (["--device", "tpu"], "device"),
+    (["--track", "v9"], "track"),
+    (["--history", "2"], "history"),
+    (["--replay-size", "0"], "--replay-size must be > 0"),
+    (["--batch-size", "-3"], "--batch-size must be > 0"),
+    (["--total-steps", "0"], "--total-steps must be > 0"),
+    (["--obs-size", "20"], "--obs-size"),
+    (["--learning-starts", "10"], "--learning-starts"),
+    (["--double", "--double-bug"], "--double-bug"),
+    (["--eval", "no/such/checkpoint.pt"], "does not exist"),
+    (["--resume", "no/such/run"], "no resume.state"),
+])
+def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, message):
+    code, err = run_main(dqn, capsys, argv)
+    assert code == 2, f"bad input {argv} must exit with code 2 like argparse"
+    assert message in err, f"the error message for {argv} should mention {message!r}: {err}"
+    assert "Traceback" not in err
+
+
+def test_incompatible_checkpoint_is_refused(dqn, capsys, smoke_run):
+    checkpoint = str(smoke_run[0] / "smoke" / "last.pt")
+    code, err = run_main(dqn, capsys, ["--eval", checkpoint, "--obs-mode", "gray"])
+    assert code == 2 and "obs-mode" in err and "rgb" in err, (
+        "a checkpoint trained on rgb frames must be refused with --obs-mode gray, naming both")
+    code, err = run_main(dqn, capsys, ["--eval", checkpoint, "--action-set", "9"])
+    assert code == 2 and "action-set" in err
+
+
+def test_resume_refuses_changed_settings(dqn, capsys, smoke_run):
+    code, err = run_main(dqn, capsys, ["--resume", str(smoke_run[0] / "smoke"), "--gamma", "0.5"])
+    assert code == 2 and "gamma" in err
+
+
+def test_unreadable_checkpoint_is_refused(dqn, capsys, tmp_path):
+    path = tmp_path / "broken.pt"
+    path.write_bytes(b"not a checkpoint")
+    code, err = run_main(dqn, capsys, ["--eval", str(path)])
+    assert code == 2 and "cannot be read" in err
+
+
+# --- learning: Q-values of a tiny corridor MDP converge to the known values -------------------
+
+GAMMA = 0.9
+
+
+def corridor_frame(cell):
+    """36x36 gray frame with a bright band at the cell (cells 0..4; 0 and 4 end the episode)."""
+    frame = np.zeros((36, 36, 1), dtype=np.uint8)
+    frame[:, cell * 7:cell * 7 + 7] = 255
+    return frame
+
+
+def corridor_step(cell, action):
+    """Actions 0 left, 1 right, 2 stay. Reaching cell 4 pays +1, cell 0 pays -1; both end."""
+    cell += (-1, 1, 0)[action]
+    return cell, {4: 1.0, 0: -1.0}.get(cell, 0.0), cell in (0, 4)
+
+
+# Q*(cell, action) with gamma 0.9 for cells 1, 2, 3: V*(3) = 1, V*(2) = 0.9, V*(1) = 0.81.
+CORRIDOR_Q = np.array([[-1.0, 0.81, 0.729],
+                       [0.729, 0.9, 0.81],
+                       [0.81, 1.0, 0.9]])
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_q_learning_converges_on_a_tiny_corridor(dqn, double):
+    """Random behaviour, the script's replay and learn(): Q must reach the true values.
+
+    A sign error in the TD error, a wrong action index, a target without (1 - terminated) or
+    a bootstrap from the wrong state all make this fail.
+    """
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    args = dqn.Args(gamma=GAMMA, optimizer="adam", learning_rate=5e-4, double=double)
+    device = torch.device("cpu")
+    q_net = dqn.make_network({"obs_mode": "gray", "history": 1, "action_set": "3",
+                              "obs_size": 36}, device)
+    target_net = copy.deepcopy(q_net)
+    optimizer = dqn.make_optimizer(args, q_net.parameters())
+    replay = dqn.UniformReplay(2000, (36, 36, 1), 1, seed=0)
+    cell, updates = None, 0
+    for step in range(1300):
+        if cell is None:
+            cell = int(rng.integers(1, 4))
+            replay.add(corridor_frame(cell), 0, 0.0, False, episode_start=True)
+        action = int(rng.integers(3))
+        cell, reward, terminated = corridor_step(cell, action)
+        replay.add(corridor_frame(cell), action, reward, terminated, episode_start=False)
+        cell = None if terminated else cell
+        if step >= 200:
+            dqn.learn(q_net, target_net, optimizer, replay.sample(32), args, device)
+            updates += 1
+            if updates % 100 == 0:
+                target_net.load_state_dict(q_net.state_dict())
+    with torch.no_grad():
+        q = q_net(torch.from_numpy(np.stack([corridor_frame(c) for c in (1, 2, 3)]))).numpy()
+    assert np.abs(q - CORRIDOR_Q).max() < 0.1, (
+        f"after 1,100 updates Q should be close to the true values\n{CORRIDOR_Q}\ngot\n"
+        f"{q.round(3)}")
+    assert list(q.argmax(axis=1)) == [1, 1, 1], "the greedy policy must drive right"
