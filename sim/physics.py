@@ -159,8 +159,8 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
             cars.append(c)
             segs.append(segment)
             rel.append(ahead)
-    count = len(cars)
-    if count:
+    offsets = speeds = widths = ()
+    if cars:
         all_offsets = traffic.offset[candidates].tolist()
         offsets = [all_offsets[c] for c in cars]
         speeds = [near.speeds[c] for c in cars]
@@ -172,12 +172,14 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     if near.may_wrap:
         np.subtract(traffic.z, length, out=traffic.z, where=traffic.z >= length)
     cars_here = []
-    for k, c in enumerate(cars):
-        z = zs[c] + near.dz_list[c]
-        if z >= length:
-            z -= length
-        if int(z // SEGMENT_LENGTH) == player_segment:
-            cars_here.append((z, offsets[k], speeds[k], widths[k]))
+    for k, ahead in enumerate(rel):
+        # a car moves less than one segment per update: only these two segments can arrive
+        if ahead == 0 or ahead == n - 1:
+            z = zs[cars[k]] + near.dz_list[cars[k]]
+            if z >= length:
+                z -= length
+            if int(z // SEGMENT_LENGTH) == player_segment:
+                cars_here.append((z, offsets[k], speeds[k], widths[k]))
     return cars_here
 
 
