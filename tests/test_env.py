@@ -1,0 +1,224 @@
+"""RacerEnv through Gymnasium: API conformance, determinism, stepping, rewards, validation."""
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim
+from sim.env import ACTION_SETS
+from sim.render import to_gray
+from sim.rewards import REWARDS, in_lane, lane, speed_fraction
+
+INFO_KEYS = {"speed", "max_speed", "x", "collision", "off_road", "in_lane", "lane", "progress",
+             "lap", "lap_time", "segment", "turns_completed", "distance"}
+LEFT, RIGHT, FASTER = 0, 1, 2
+
+
+@pytest.mark.parametrize("env_id", ["Racer-v0", "RacerTraffic-v0"])
+def test_check_env(env_id):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(gym.make(env_id).unwrapped)
+
+
+def rollout(env, seed, actions):
+    obs, info = env.reset(seed=seed)
+    out = [(obs, info)]
+    for a in actions:
+        obs, reward, terminated, truncated, info = env.step(a)
+        out.append((obs, reward, terminated, truncated, info))
+        if terminated or truncated:
+            break
+    return out
+
+
+def test_determinism_with_traffic_and_sprites():
+    actions = np.random.default_rng(1).integers(0, 3, 40)
+    a = rollout(gym.make("RacerTraffic-v0"), 7, actions)
+    b = rollout(gym.make("RacerTraffic-v0"), 7, actions)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
+    c = rollout(gym.make("RacerTraffic-v0"), 8, actions)
+    assert not np.array_equal(a[0][0], c[0][0])  # other sprites
+
+
+def test_reset_info_and_spaces():
+    env = gym.make("Racer-v0")
+    obs, info = env.reset(seed=0)
+    assert set(info) == INFO_KEYS
+    assert obs.shape == (84, 84, 3) and obs.dtype == np.uint8
+    # 5 start frames of throttle: 15 updates of 40 -> speed 600
+    assert info["speed"] == pytest.approx(600) and info["x"] == 0 and info["lane"] == 1
+    assert env.unwrapped.action_names == ("left+faster", "right+faster", "faster")
+    assert env.unwrapped.action_keys[0] == (True, False, True, False)
+    _, _, _, _, info = env.step(FASTER)
+    assert set(info) == INFO_KEYS and info["speed"] == pytest.approx(600 + 12 * 40)
+
+
+def test_nine_action_set_is_spec_b10_order():
+    names = gym.make("Racer-v0", action_set="9").unwrapped.action_names
+    assert names == ("left+faster", "left+slower", "left", "right+faster", "right+slower",
+                     "right", "faster", "slower", "noop")
+    assert len(ACTION_SETS["6"]) == 6 and len(ACTION_SETS["5"]) == 5
+
+
+def test_observation_is_not_mutated_later():
+    env = gym.make("Racer-v0")
+    obs, _ = env.reset(seed=0)
+    kept = obs.copy()
+    for _ in range(5):
+        env.step(FASTER)
+    np.testing.assert_array_equal(obs, kept)
+
+
+def test_gray_observation():
+    gray = gym.make("Racer-v0", obs_mode="gray", obs_width=64, obs_height=48)
+    rgb = gym.make("Racer-v0", obs_width=64, obs_height=48)
+    g, _ = gray.reset(seed=3)
+    c, _ = rgb.reset(seed=3)
+    assert g.shape == (48, 64, 1) and gray.observation_space.shape == (48, 64, 1)
+    np.testing.assert_array_equal(g, to_gray(c))
+
+
+class Recorder:
+    """A reward_fn that returns the frame's x and remembers every telemetry it saw."""
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, telemetry):
+        self.seen.append(dict(telemetry))
+        return telemetry["x"] + 1.0
+
+
+def test_reward_is_the_mean_of_the_frames_and_terminal_frame_alone():
+    recorder = Recorder()
+    env = gym.make("Racer-v0", reward_fn=recorder)
+    env.reset(seed=0)
+    recorder.seen.clear()
+    _, reward, terminated, _, _ = env.step(LEFT)
+    assert not terminated and len(recorder.seen) == 4
+    assert reward == pytest.approx(np.mean([t["x"] + 1 for t in recorder.seen]))
+    while not terminated:
+        recorder.seen.clear()
+        _, reward, terminated, _, info = env.step(LEFT)
+    last = recorder.seen[-1]
+    assert last["off_road"] and info["off_road"] and info["x"] < -0.8 and info["lane"] is None
+    assert reward == last["x"] + 1.0  # only the terminal frame counts
+    summed = gym.make("Racer-v0", reward_fn=Recorder(), reward_reduce="sum")
+    summed.reset(seed=0)
+    _, reward, _, _, _ = summed.step(LEFT)
+    assert reward == pytest.approx(sum(t["x"] + 1 for t in summed.unwrapped.reward_fn.seen[-4:]))
+
+
+def test_r2_terminal_reward_off_road():
+    env = gym.make("Racer-v0")
+    env.reset(seed=0)
+    terminated = False
+    while not terminated:
+        _, reward, terminated, _, _ = env.step(LEFT)
+    assert reward == -0.8
+
+
+def telemetry(speed=6000.0, x=0.0, collision=None, off_road=False, progress=0.5):
+    return {"speed": speed, "max_speed": 12000.0, "x": x, "collision": collision,
+            "off_road": off_road, "in_lane": in_lane(x), "progress": progress}
+
+
+def test_reward_known_answers():
+    r1, r2 = REWARDS["R1"], REWARDS["R2"]
+    assert speed_fraction(6000, 12000) == 0.5
+    assert r1(telemetry()) == pytest.approx(0.2 + 5 * 0.5)
+    assert r1(telemetry(collision="car")) == -5 and r1(telemetry(off_road=True)) == -5
+    assert r1(telemetry(speed=0.0)) == -10
+    assert r1(telemetry(speed=12000.0)) == pytest.approx(5.2)
+    assert r2(telemetry()) == 0.5                          # in lane: S
+    assert r2(telemetry(x=0.4)) == pytest.approx(0.4)      # out of lane: 0.8 S
+    assert r2(telemetry(collision="sprite", off_road=True)) == -1  # collision first
+    assert r2(telemetry(off_road=True, speed=0.0)) == -0.8          # then off road
+    assert r2(telemetry(speed=0.0)) == -1
+    assert REWARDS["raphie"] is r2
+    assert REWARDS["rishi-1"](telemetry(speed=600.0)) == pytest.approx(0.7)
+    assert REWARDS["position"](telemetry(progress=0.2)) == pytest.approx(0.6)
+
+
+def test_in_lane_and_lane():
+    assert [in_lane(x) for x in (0.0, 0.2, 0.21, 0.49, 0.5, -0.65, 0.8, 0.81)] == \
+        [True, True, False, False, True, True, True, False]
+    assert [lane(x, False) for x in (-0.5, 0.0, 0.5)] == [0, 1, 2] and lane(0.9, True) is None
+
+
+def test_named_reward_r1_through_the_env():
+    env = gym.make("Racer-v0", reward="R1", track="straight")
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(FASTER)
+    speeds = [600 + 3 * 40 * k for k in range(1, 5)]
+    assert reward == pytest.approx(np.mean([0.2 + 5 * s / 12000 for s in speeds]))
+
+
+def test_random_start_steps():
+    env = gym.make("Racer-v0")
+    _, plain = env.reset(seed=2)
+    _, started = env.reset(seed=2, options={"random_start_steps": 6})
+    _, again = env.reset(seed=2, options={"random_start_steps": 6})
+    assert started["distance"] > plain["distance"]
+    assert started == again
+    ctor = gym.make("Racer-v0", random_start_steps=6)
+    _, from_ctor = ctor.reset(seed=2)
+    assert from_ctor == started
+
+
+def test_truncation_on_max_steps_and_max_laps():
+    env = gym.make("Racer-v0", track="straight", max_steps=3)
+    env.reset(seed=0)
+    assert [env.step(FASTER)[3] for _ in range(3)] == [False, False, True]
+    env = gym.make("Racer-v0", track="straight", max_laps=1)
+    env.reset(seed=0)
+    for steps in range(1, 200):
+        _, _, terminated, truncated, info = env.step(FASTER)
+        if truncated:
+            break
+    assert truncated and not terminated and info["lap"] == 1
+    assert 40 < steps < 100  # 100,000 units: 5 s to top speed, then 60 segments/s
+
+
+def test_turns_completed_on_the_easy_track():
+    env = gym.make("Racer-v0", track="easy", max_laps=1)
+    _, info = env.reset(seed=0)
+    truncated = terminated = False
+    while not (terminated or truncated):  # a simple centring driver
+        action = LEFT if info["x"] > 0.1 else RIGHT if info["x"] < -0.1 else FASTER
+        _, _, terminated, truncated, info = env.step(action)
+    assert truncated and info["turns_completed"] == len(env.unwrapped.track.sections) == 2
+
+
+def test_render_human_view():
+    env = gym.make("Racer-v0", render_mode="rgb_array", render_width=160, render_height=120)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8
+
+
+@pytest.mark.parametrize("kwargs, value", [
+    ({"track": "v9"}, "'v9'"), ({"obs_mode": "hsv"}, "'hsv'"), ({"action_set": "7"}, "'7'"),
+    ({"reward": "R3"}, "'R3'"), ({"obs_width": 0}, "obs_width"), ({"obs_height": -4}, "-4"),
+    ({"render_width": 0}, "render_width"), ({"x_bound": 0}, "x_bound"),
+    ({"x_bound": -1.0}, "-1.0"), ({"reward_reduce": "max"}, "'max'"),
+    ({"max_steps": 0}, "max_steps"), ({"traffic": -1}, "traffic"),
+    ({"render_mode": "human"}, "'human'"), ({"reward_fn": 3}, "reward_fn"),
+])
+def test_bad_arguments_raise_value_error_naming_the_value(kwargs, value):
+    with pytest.raises(ValueError, match=value):
+        sim.RacerEnv(**kwargs)
+
+
+@pytest.mark.parametrize("action", [3, -1, 1.5, "0"])
+def test_bad_action_raises_value_error(action):
+    env = sim.RacerEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(action)
