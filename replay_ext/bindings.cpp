@@ -19,37 +19,30 @@ struct LockedHeap {
     std::mutex mutex;
 };
 
-// 1-D arrays copied to int64 / double vectors, so the GIL can be released while they are used.
-py::array as_array(const py::object& values, const char* name) {
-    py::array array = py::array::ensure(values);
-    if (!array) throw std::invalid_argument(std::string(name) + " must be array-like");
-    return array;
+// A 1-D array whose dtype kind is one of `kinds` (numpy codes: 'i' signed, 'u' unsigned,
+// 'f' float), copied to a vector so the GIL can be released while it is used. An empty array
+// (e.g. a float64 []) is accepted whatever its dtype.
+template <typename T>
+std::vector<T> copy_1d(const py::object& values, const std::string& name, const std::string& kinds,
+                       const std::string& kinds_meaning) {
+    const py::array array = py::array::ensure(values);
+    if (!array) throw std::invalid_argument(name + " must be array-like");
+    if (array.ndim() != 1)
+        throw std::invalid_argument(name + " must be a 1-D array, got " +
+                                    std::to_string(array.ndim()) + " dimensions");
+    if (array.size() > 0 && kinds.find(array.dtype().kind()) == std::string::npos)
+        throw std::invalid_argument(name + " must be " + kinds_meaning + ", got dtype " +
+                                    py::str(array.dtype()).cast<std::string>());
+    const auto converted = py::array_t<T, py::array::c_style | py::array::forcecast>::ensure(array);
+    return std::vector<T>(converted.data(), converted.data() + converted.size());
 }
 
 std::vector<int64_t> copy_ids(const py::object& values) {
-    const py::array array = as_array(values, "ids");
-    if (array.ndim() != 1)
-        throw std::invalid_argument("ids must be a 1-D array, got " + std::to_string(array.ndim()) +
-                                    " dimensions");
-    const char kind = array.dtype().kind();
-    if (kind != 'i' && kind != 'u')
-        throw std::invalid_argument("ids must be integers, got dtype " +
-                                    py::str(array.dtype()).cast<std::string>());
-    const auto ints = py::array_t<int64_t, py::array::c_style | py::array::forcecast>::ensure(array);
-    return std::vector<int64_t>(ints.data(), ints.data() + ints.size());
+    return copy_1d<int64_t>(values, "ids", "iu", "integers");
 }
 
 std::vector<double> copy_td_errors(const py::object& values) {
-    const py::array array = as_array(values, "td_errors");
-    if (array.ndim() != 1)
-        throw std::invalid_argument("td_errors must be a 1-D array, got " +
-                                    std::to_string(array.ndim()) + " dimensions");
-    const char kind = array.dtype().kind();
-    if (kind != 'f' && kind != 'i' && kind != 'u')
-        throw std::invalid_argument("td_errors must be real numbers, got dtype " +
-                                    py::str(array.dtype()).cast<std::string>());
-    const auto reals = py::array_t<double, py::array::c_style | py::array::forcecast>::ensure(array);
-    return std::vector<double>(reals.data(), reals.data() + reals.size());
+    return copy_1d<double>(values, "td_errors", "fiu", "real numbers");
 }
 
 py::tuple get_state(LockedHeap& self) {
@@ -73,7 +66,8 @@ LockedHeap* set_state(const py::tuple& state) {
         throw std::invalid_argument("pickled RankBasedHeap state must have 6 items, got " +
                                     std::to_string(state.size()));
     const std::vector<int64_t> ids = copy_ids(state[3]);
-    const std::vector<double> priorities = copy_td_errors(state[4]);
+    const std::vector<double> priorities =
+        copy_1d<double>(state[4], "state priorities", "f", "floats");
     if (ids.size() != priorities.size())
         throw std::invalid_argument("pickled state has " + std::to_string(ids.size()) +
                                     " ids but " + std::to_string(priorities.size()) +

@@ -67,6 +67,9 @@ public:
         for (int64_t r = 1; r <= capacity; ++r)
             prefix_mass_[r] = prefix_mass_[r - 1] + std::pow(static_cast<double>(r), -alpha);
         boundaries_.resize(static_cast<size_t>(batch_size) + 1);
+        search_u_.resize(static_cast<size_t>(batch_size));
+        search_first_.resize(static_cast<size_t>(batch_size));
+        search_length_.resize(static_cast<size_t>(batch_size));
     }
 
     int64_t size() const { return static_cast<int64_t>(heap_.size()); }
@@ -119,15 +122,32 @@ public:
         const std::vector<int64_t>& bounds = segment_boundaries();
         const double total = prefix_mass_[size()];
         const double k = static_cast<double>(batch_size_);
-        int64_t max_rank = 1;
+        int64_t longest = 1;
         for (int64_t j = 0; j < batch_size_; ++j) {
             // Same rounding as the cuts in segment_boundaries(), so u never leaves segment j's
-            // rank range; the clamp only catches the top cut, which is N by definition.
-            const double u = total * (static_cast<double>(j) + uniform01()) / k;
-            const auto first = prefix_mass_.begin() + bounds[j];
-            const auto last = prefix_mass_.begin() + bounds[j + 1];
-            const int64_t rank = std::min<int64_t>(
-                std::lower_bound(first, last + 1, u) - prefix_mass_.begin(), bounds[j + 1]);
+            // rank range; the final clamp only catches the top cut, which is N by definition.
+            search_u_[j] = total * (static_cast<double>(j) + uniform01()) / k;
+            search_first_[j] = bounds[j];
+            search_length_[j] = bounds[j + 1] - bounds[j] + 1;
+            longest = std::max(longest, search_length_[j]);
+        }
+        // Binary search for the first r in segment j's range with S(r) >= u, all segments in
+        // lock step: the searches are independent, so their memory reads overlap instead of
+        // waiting for each other (S stops fitting in the cache at large capacities). A finished
+        // search (length 1) takes steps of 0.
+        for (int64_t remaining = longest; remaining > 1; remaining -= remaining / 2) {
+            for (int64_t j = 0; j < batch_size_; ++j) {
+                const int64_t half = search_length_[j] / 2;
+                const bool below = prefix_mass_[search_first_[j] + half] < search_u_[j];
+                search_first_[j] += half * below;  // arithmetic, not a (mispredicted) branch
+                search_length_[j] -= half;
+            }
+        }
+        int64_t max_rank = 1;
+        for (int64_t j = 0; j < batch_size_; ++j) {
+            const int64_t first = search_first_[j];
+            const int64_t rank =
+                std::min(first + (prefix_mass_[first] < search_u_[j] ? 1 : 0), bounds[j + 1]);
             ranks[j] = rank;
             ids[j] = heap_[rank - 1].id;
             max_rank = std::max(max_rank, rank);
@@ -161,7 +181,9 @@ public:
 
     // A sorted array is a valid heap: afterwards slot order is the exact rank order.
     void sort() {
-        std::sort(heap_.begin(), heap_.end(), comes_before);
+        // A lambda, not the function pointer, so std::sort inlines the comparison.
+        std::sort(heap_.begin(), heap_.end(),
+                  [](const Entry& a, const Entry& b) { return comes_before(a, b); });
         for (int64_t slot = 0; slot < size(); ++slot) position_[heap_[slot].id] = slot;
     }
 
@@ -267,8 +289,10 @@ private:
     std::vector<Entry> heap_;
     std::vector<int64_t> position_;      // id -> heap slot, -1 when absent
     std::vector<double> prefix_mass_;    // prefix_mass_[r] = S(r) = sum_{i<=r} i^-alpha
-    std::vector<int64_t> boundaries_;    // segment boundaries, valid while size() == boundaries_size_
+    std::vector<int64_t> boundaries_;    // valid while size() == boundaries_size_
     int64_t boundaries_size_ = -1;
+    std::vector<double> search_u_;  // scratch of sample(): per segment the drawn mass u,
+    std::vector<int64_t> search_first_, search_length_;  // and its search range
 };
 
 }  // namespace rank_heap
