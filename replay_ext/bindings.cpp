@@ -134,18 +134,18 @@ PYBIND11_MODULE(_rank_heap, m) {
             "sample",
             [](LockedHeap& self, double beta, bool return_ranks) -> py::tuple {
                 const py::ssize_t k = self.heap.batch_size();
-                py::array_t<int64_t> ids(k), ranks(k);
+                py::array_t<int64_t> ids(k);
                 py::array_t<float> weights(k);
+                std::vector<int64_t> ranks(static_cast<size_t>(k));
                 int64_t* id_out = ids.mutable_data();
-                int64_t* rank_out = ranks.mutable_data();
                 float* weight_out = weights.mutable_data();
                 {
                     py::gil_scoped_release release;
                     std::lock_guard<std::mutex> lock(self.mutex);
-                    self.heap.sample(beta, id_out, weight_out, rank_out);
+                    self.heap.sample(beta, id_out, weight_out, ranks.data());
                 }
-                if (return_ranks) return py::make_tuple(ids, weights, ranks);
-                return py::make_tuple(ids, weights);
+                if (!return_ranks) return py::make_tuple(ids, weights);
+                return py::make_tuple(ids, weights, py::array_t<int64_t>(k, ranks.data()));
             },
             py::arg("beta"), py::arg("return_ranks") = false,
             "Draw one id per segment: (ids int64, weights float32[, ranks int64 1-based]).")
