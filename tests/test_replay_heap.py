@@ -2,6 +2,7 @@
 against the pure-Python models in reference_rank_heap.py, max priority, re-add, pickling."""
 import copy
 import pickle
+import threading
 
 import numpy as np
 import pytest
@@ -194,3 +195,35 @@ def test_pickle_of_empty_heap():
     assert len(clone) == 0 and clone.max_priority == 1.0
     clone.add(4)
     assert clone.heap_ids().tolist() == [4]
+
+
+def test_update_accepts_lists_ints_and_empty_input():
+    heap = RankBasedHeap(5, batch_size=1)
+    for transition_id in range(3):
+        heap.add(transition_id)
+    heap.update([2, 0], [-3, 2])  # Python ints, integer TD errors
+    heap.update(np.array([1], dtype=np.uint8), np.array([0.5], dtype=np.float32))
+    heap.update([], [])
+    assert [heap.priority(i) for i in range(3)] == [2.0, 0.5, 3.0]
+
+
+def test_threads_sharing_one_heap_keep_it_valid():
+    # update/sample/sort release the GIL; the heap's mutex must keep concurrent callers apart.
+    heap = RankBasedHeap(2000, batch_size=32, seed=1)
+    for transition_id in range(2000):
+        heap.add(transition_id)
+
+    def work(seed):
+        rng = np.random.default_rng(seed)
+        for step in range(300):
+            ids, _ = heap.sample(0.5)
+            heap.update(ids, rng.normal(size=32))
+            if step % 100 == 0:
+                heap.sort()
+
+    threads = [threading.Thread(target=work, args=(seed,)) for seed in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert_valid_heap(heap)
