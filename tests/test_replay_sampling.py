@@ -62,8 +62,9 @@ def test_chi_square_critical_value_known_answer():
     assert chi_square_critical_value(9) == pytest.approx(27.88, abs=0.3)
 
 
-def test_marginal_rank_distribution_is_p():
-    n, k, batches = 50, 8, 20000
+@pytest.mark.parametrize("n, k", [(50, 8), (10, 8)])  # (10, 8): segments share ranks
+def test_marginal_rank_distribution_is_p(n, k):
+    batches = 20000
     heap = filled_heap(n, alpha=0.7, batch_size=k, seed=5)
     counts = np.zeros(n)
     for _ in range(batches):
