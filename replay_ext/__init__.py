@@ -12,7 +12,8 @@ batch_size segments of equal mass and one rank is drawn from each, so the margin
 distribution over ranks is exactly P. Importance weights are (N P(i))^-beta normalised by the
 batch maximum, i.e. (rank / max rank in batch)^(alpha beta): the largest is exactly 1.
 
-Bad input raises ValueError; an id outside [0, capacity) raises IdOutOfRangeError, which is
+update(), sample() and sort() release the GIL; an internal mutex makes a heap safe to share
+between threads. Bad input raises ValueError; an id outside [0, capacity) raises IdOutOfRangeError, which is
 both an IndexError and a ValueError.
 """
 from ._rank_heap import IdOutOfRangeError, RankBasedHeap
