@@ -4,8 +4,8 @@ The trainer stores transitions in a ring buffer of `capacity` slots; this module
 which slot ids to replay. `RankBasedHeap` keeps a binary max-heap of (priority = |TD error|, id)
 as an array and uses it as an approximation of the sorted order: array slot s plays rank s + 1.
 Heap order: higher priority first, ties broken by the smaller id. A position map id -> slot
-gives O(log N) updates. New ids (and overwritten ones) get the current max priority, so each
-transition is replayed at least once; `sort()` repairs the approximation exactly.
+gives O(log N) updates. New ids (and overwritten ones) get the current max priority, so they
+rank at the top and are replayed soon; `sort()` repairs the approximation exactly.
 
 Sampling: P(rank r) = r^-alpha / sum_{i<=N} i^-alpha. The probability mass is cut into
 batch_size segments of equal mass and one rank is drawn from each, so the marginal
@@ -13,8 +13,8 @@ distribution over ranks is exactly P. Importance weights are (N P(i))^-beta norm
 batch maximum, i.e. (rank / max rank in batch)^(alpha beta): the largest is exactly 1.
 
 update(), sample() and sort() release the GIL; an internal mutex makes a heap safe to share
-between threads. Bad input raises ValueError; an id outside [0, capacity) raises IdOutOfRangeError, which is
-both an IndexError and a ValueError.
+between threads. Bad input raises ValueError; an id outside [0, capacity) raises
+IdOutOfRangeError, which is both an IndexError and a ValueError.
 """
 from ._rank_heap import IdOutOfRangeError, RankBasedHeap
 
