@@ -838,6 +838,7 @@ def train(args):
             progress.update(1)
             if run.step % args.checkpoint_every == 0:
                 save_checkpoints()
+        loop_end = time.perf_counter()
         if run.step % args.checkpoint_every != 0:
             save_checkpoints()
         if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for a best window
@@ -852,7 +853,7 @@ def train(args):
     summary = {"run_dir": run_dir, "step": run.step, "updates": run.updates,
                "episodes": run.episode, "interrupted": bool(stop)}
     if learning_clock is not None:
-        seconds = time.perf_counter() - learning_clock[0]
+        seconds = loop_end - learning_clock[0]
         summary["learning_steps_per_second"] = (run.step - learning_clock[1]) / max(seconds, 1e-9)
     if stop:
         print(f"interrupted: saved the run at step {run.step}; continue with "
@@ -871,9 +872,11 @@ def annotate(frame, qs, action, action_names):
 
     image = Image.fromarray(frame)
     draw = ImageDraw.Draw(image)
+    top = image.height - 8 - 12 * len(action_names)  # bottom left, clear of the game's HUD
+    draw.rectangle((4, top - 4, 170, image.height - 4), fill=(0, 0, 0))
     for i, (name, q) in enumerate(zip(action_names, qs)):
         mark = ">" if i == action else " "
-        draw.text((8, 8 + 12 * i), f"{mark} {name}: {q:+.3f}",
+        draw.text((8, top + 12 * i), f"{mark} {name}: {q:+.3f}",
                   fill=(255, 255, 0) if i == action else (255, 255, 255))
     return image
 

@@ -1,0 +1,84 @@
+"""How close does dqn_racer.py's training loop get to the cost of its network work alone?
+
+For uniform and prioritized replay, in the same process:
+  loop: dqn_racer.train() on Racer-v0 after learning has started (env steps, replay, epsilon-
+        greedy, one update every --train-frequency steps, metrics), in agent steps per second;
+  bare: the same network work and nothing else: a greedy forward for one state every step and
+        one learn() on a fixed minibatch every --train-frequency steps (no env, no replay).
+The ratio loop / bare is the share of the bound the loop reaches (goal: >= 0.9). Each loop run is
+paired with a bare run just before it, because on a shared machine the speed drifts.
+
+    python bench/bench_train.py                    # defaults: the script's default network
+    python bench/bench_train.py --steps 4000 --repeats 3
+"""
+import argparse
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+import dqn_racer  # noqa: E402
+
+
+def bare_steps_per_second(args, steps):
+    """Agent steps/s of only the network work: act every step, learn every train_frequency."""
+    device = torch.device("cpu")
+    config = dqn_racer.network_config(args)
+    q_net = dqn_racer.make_network(config, device)
+    target_net = dqn_racer.make_network(config, device)
+    optimizer = dqn_racer.make_optimizer(args, q_net.parameters())
+    channels = (3 if args.obs_mode == "rgb" else 1) * args.history
+    rng = np.random.default_rng(0)
+    shape = (args.batch_size, args.obs_size, args.obs_size, channels)
+    batch = dqn_racer.Batch(
+        rng.integers(0, 256, shape, dtype=np.uint8), rng.integers(0, 3, args.batch_size),
+        rng.normal(size=args.batch_size).astype(np.float32),
+        rng.integers(0, 256, shape, dtype=np.uint8), np.zeros(args.batch_size, np.float32),
+        np.ones(args.batch_size, np.float32), np.arange(args.batch_size))
+    state = batch.states[0]
+    dqn_racer.learn(q_net, target_net, optimizer, batch, args, device)  # warm up
+    start = time.perf_counter()
+    for step in range(1, steps + 1):
+        dqn_racer.q_values(q_net, state, device).argmax()
+        if step % args.train_frequency == 0:
+            dqn_racer.learn(q_net, target_net, optimizer, batch, args, device)
+    return steps / (time.perf_counter() - start)
+
+
+def loop_steps_per_second(args):
+    with tempfile.TemporaryDirectory() as runs_dir:
+        summary = dqn_racer.train(dqn_racer.Args(**{**vars(args), "runs_dir": runs_dir}))
+    return summary["learning_steps_per_second"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=2000, help="measured steps after learning "
+                        "starts, per run")
+    parser.add_argument("--learning-starts", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=1, help="pairs of runs per replay kind")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
+    parser.add_argument("--track", default="v2")
+    cli = parser.parse_args()
+    for prioritized in (False, True):
+        name = "prioritized" if prioritized else "uniform"
+        # epsilon reaches its end at once, so nearly every step needs a forward pass, as in bare
+        args = dqn_racer.Args(
+            run_name=f"bench_{name}", total_steps=cli.learning_starts + cli.steps,
+            learning_starts=cli.learning_starts, replay_size=cli.learning_starts + cli.steps,
+            eps_decay_steps=1, checkpoint_every=10 ** 9, prioritized=prioritized,
+            threads=cli.threads, track=cli.track)
+        dqn_racer.seed_everything(args.seed, torch.device("cpu"), args.threads)
+        for repeat in range(cli.repeats):
+            bare = bare_steps_per_second(args, cli.steps)
+            loop = loop_steps_per_second(args)
+            print(f"{name:12s} run {repeat}: loop {loop:7.1f} steps/s, bare network bound "
+                  f"{bare:7.1f} steps/s, ratio {loop / bare:.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
