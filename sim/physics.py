@@ -25,6 +25,7 @@ Deviations from JavaScript Racer:
   np_random into PlayerState.bounce before rendering, so frames are deterministic.
 """
 from dataclasses import dataclass, field
+import math
 
 import numpy as np
 
@@ -35,8 +36,7 @@ from sim.track import (ACCEL, BREAKING, CARS, CENTRIFUGAL, DECEL, DRAW_DISTANCE,
 AI_LOOKAHEAD = 20  # the car AI looks at segments 1..19 ahead
 AI_BEHIND = 20     # cars this many segments behind the player still steer (see Deviations)
 PLAYER_X_LIMIT = 3
-NEAR_REFRESH_STEPS = 12       # how often the set of possibly-near cars is recomputed
-REFRESH_MARGIN_PER_STEP = 2   # segments the player can move relative to a car per update
+PLAN_STEPS = 12    # updates between rebuilds of the traffic plan (see _TrafficPlan)
 
 
 @dataclass
@@ -63,8 +63,9 @@ class Traffic:
     offset: np.ndarray  # float64 (C,) lateral, like PlayerState.x
     speed: np.ndarray   # float64 (C,) constant per car
     kind: np.ndarray    # int16 (C,) index into SPRITE_NAMES
-    # physics' cache of the cars that may be near the player (see update_cars); None = rebuild
-    near: "_NearCars | None" = field(default=None, repr=False, compare=False)
+    # physics' cache of which cars can matter soon (_TrafficPlan); set it to None after
+    # editing the arrays by hand
+    near: "_TrafficPlan | None" = field(default=None, repr=False, compare=False)
 
     @property
     def width(self):
@@ -72,28 +73,78 @@ class Traffic:
         return SPRITE_WIDTHS[self.kind]
 
 
-class _NearCars:
-    """The cars that can come within the AI window in the next `steps_left` updates.
+def _cyclic_within(delta, lo, hi, n):
+    """Whether the signed segment difference delta (mod n) can be read as one in [lo, hi]."""
+    return (delta - lo) % n <= hi - lo if hi - lo < n - 1 else np.ones_like(delta, dtype=bool)
 
-    Relative to the player a car moves at most REFRESH_MARGIN_PER_STEP segments per update
-    (the player's one segment, plus up to one more when a collision puts the player back),
-    so a window widened by that much per update stays a superset for `steps_left` updates.
+
+class _TrafficPlan:
+    """Which cars can matter to updateCars in the next `steps_left` updates, and how.
+
+    Built every PLAN_STEPS updates from bounds on how far things can move meanwhile: the player
+    moves at most one segment per update relative to its segment (a collision only puts it back
+    within its segment), a car dz = speed * dt. With those bounds:
+    - `steering`: cars that can be in the AI window and can meet a reason to steer (a slower car
+      or the player within 1..19 segments ahead, or |offset| > 0.9), each with its possible
+      blockers (slower cars that can come within 1..19 segments ahead of it), in creation
+      order. All other cars' offsets provably stay unchanged for these updates.
+    - `close`: cars that can end an update in the player's segment (collision candidates).
+    Everything is indexed into `index` (global car ids, ascending = creation order).
     """
 
-    def __init__(self, track, traffic, player_segment, dt):
+    def __init__(self, track, traffic, player_segment, dt, previous=None):
         n = track.n_segments
-        margin = NEAR_REFRESH_STEPS * REFRESH_MARGIN_PER_STEP
-        ahead = (traffic.z // SEGMENT_LENGTH - player_segment) % n
-        keep = (ahead < DRAW_DISTANCE + AI_LOOKAHEAD + margin) | (ahead >= n - AI_BEHIND - margin)
-        self.index = np.flatnonzero(keep)
+        steps = PLAN_STEPS
+        if previous is not None and previous.dt == dt:  # car speeds never change
+            self.dz, self.wrap_from = previous.dz, previous.wrap_from
+            player_margin, car_margin = previous.margins
+        else:
+            self.dz = traffic.speed * dt
+            top = float(traffic.speed.max()) * dt / SEGMENT_LENGTH
+            spread = top - float(traffic.speed.min()) * dt / SEGMENT_LENGTH
+            player_margin = math.ceil(steps * (1 + top)) + 2
+            car_margin = math.ceil(steps * spread) + 2
+            self.wrap_from = track.n_segments - 2 - steps * top  # a car beyond may wrap
+        self.margins = player_margin, car_margin
+        # the only cars that can be in the AI window or within 1..19 segments ahead of one
+        # (few whole-array operations: they dominate the cost of a plan)
+        seg = traffic.z // SEGMENT_LENGTH
+        lo = -AI_BEHIND - player_margin - car_margin
+        hi = DRAW_DISTANCE + 2 * AI_LOOKAHEAD + player_margin + car_margin
+        pool = (np.flatnonzero((seg - (player_segment + lo)) % n <= hi - lo) if hi - lo < n - 1
+                else np.arange(len(seg)))
+        self.may_wrap = bool(seg.max() >= self.wrap_from)
+        seg = seg[pool].astype(np.int64)
+        ahead = (seg - player_segment) % n
+        speed = traffic.speed[pool]
+        window = _cyclic_within(ahead, -AI_BEHIND - player_margin,
+                                DRAW_DISTANCE + AI_LOOKAHEAD - 1 + player_margin, n)
+        meets_player = _cyclic_within(-ahead, 1 - player_margin, AI_LOOKAHEAD - 1 + player_margin, n)
+        close = _cyclic_within(ahead, -1 - player_margin, 1 + player_margin, n)
+        candidates = np.flatnonzero(window)
+        # blocks[k, j]: pool car j may come within 1..19 segments ahead of candidate k, slower
+        blocks = (_cyclic_within(seg[None, :] - seg[candidates, None], 1 - car_margin,
+                                 AI_LOOKAHEAD - 1 + car_margin, n)
+                  & (speed[None, :] < speed[candidates, None]))
+        steering = (blocks.any(axis=1) | meets_player[candidates]
+                    | (np.abs(traffic.offset[pool[candidates]]) > 0.9))
+        involved = close.copy()
+        involved[candidates[steering]] = True
+        involved |= blocks[steering].any(axis=0)
+        members = np.flatnonzero(involved)  # positions in pool, ascending = creation order
+        position = dict(zip(members.tolist(), range(len(members))))
+        self.index = pool[members]
+        self.steering = [(position[k], [position[j] for j in np.flatnonzero(row).tolist()])
+                         for k, row in zip(candidates[steering].tolist(), blocks[steering])]
+        self.close = [position[k] for k in np.flatnonzero(close).tolist()]
+        # the involved cars' state as Python floats, kept in step with the arrays
+        self.zs = traffic.z[self.index].tolist()
+        self.offsets = traffic.offset[self.index].tolist()
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
         self.dt = dt
-        self.dz = traffic.speed * dt
         self.dz_list = self.dz[self.index].tolist()
-        self.steps_left = NEAR_REFRESH_STEPS
-        # whether any car can pass the end of the track before the next rebuild
-        self.may_wrap = bool(np.any(traffic.z + NEAR_REFRESH_STEPS * self.dz >= track.length))
+        self.steps_left = steps
 
 
 def make_traffic(track, rng, n_cars):
@@ -137,94 +188,58 @@ def steer_direction(car_offset, obstacle_x):
 def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     """updateCars + updateCarOffset (spec A5.1) for one step; moves `traffic` in place.
 
-    All z move with one numpy add. The Python steering AI runs only for the cars in the AI
-    window (see Deviations), found among a cached superset of candidates that is rebuilt every
-    NEAR_REFRESH_STEPS updates. Returns the cars in the player's segment after the move as
-    (z, offset, speed, width) tuples, in creation order, for the collision test.
+    All z move with one numpy add. The steering AI (in Python) runs for the cars of the AI
+    window (see Deviations) that a _TrafficPlan, rebuilt every PLAN_STEPS updates, says can have
+    a reason to steer; for all other cars it would return 0. Returns the cars in the player's
+    segment after the move as (z, offset, speed, width) tuples, in creation order, for the
+    collision test.
     """
-    near = traffic.near
-    if near is None or near.steps_left == 0 or near.dt != dt:
-        near = traffic.near = _NearCars(track, traffic, player_segment, dt)
-    near.steps_left -= 1
+    plan = traffic.near
+    if plan is None or plan.steps_left == 0 or plan.dt != dt:
+        plan = traffic.near = _TrafficPlan(track, traffic, player_segment, dt, plan)
+    plan.steps_left -= 1
     n = track.n_segments
     length = track.length
-    candidates = near.index
-    zs = traffic.z[candidates].tolist()
-    # the cars inside the AI window, as positions into the candidate lists, in creation order
-    cars, segs, rel = [], [], []
-    for c, z in enumerate(zs):
-        segment = int(z // SEGMENT_LENGTH)
+    zs, offsets, speeds, widths = plan.zs, plan.offsets, plan.speeds, plan.widths
+    segs = [int(z // SEGMENT_LENGTH) for z in zs]
+    moved = []
+    for k, blockers in plan.steering:  # creation order: later cars see earlier cars' new offsets
+        segment = segs[k]
         ahead = (segment - player_segment) % n
-        if ahead < DRAW_DISTANCE + AI_LOOKAHEAD or ahead >= n - AI_BEHIND:
-            cars.append(c)
-            segs.append(segment)
-            rel.append(ahead)
-    offsets = speeds = widths = ()
-    if cars:
-        all_offsets = traffic.offset[candidates].tolist()
-        offsets = [all_offsets[c] for c in cars]
-        speeds = [near.speeds[c] for c in cars]
-        widths = [near.widths[c] for c in cars]
-        if _steer_cars(segs, rel, offsets, speeds, widths, n, player_segment, player_x,
-                       player_speed):
-            traffic.offset[candidates[cars]] = offsets
-    traffic.z += near.dz
-    if near.may_wrap:
-        np.subtract(traffic.z, length, out=traffic.z, where=traffic.z >= length)
-    cars_here = []
-    for k, ahead in enumerate(rel):
-        # a car moves less than one segment per update: only these two segments can arrive
-        if ahead == 0 or ahead == n - 1:
-            z = zs[cars[k]] + near.dz_list[cars[k]]
-            if z >= length:
-                z -= length
-            if int(z // SEGMENT_LENGTH) == player_segment:
-                cars_here.append((z, offsets[k], speeds[k], widths[k]))
-    return cars_here
-
-
-def _steer_cars(segs, rel, offsets, speeds, widths, n, player_segment, player_x, player_speed):
-    """updateCarOffset for each car of the AI window, in creation order; updates `offsets` in
-    place (later cars see earlier cars' new offsets, as in the game) and says whether any moved.
-
-    A car swerves around the nearest slower obstacle overlapping it (at 1.2 x the widths) 1..19
-    segments ahead, the player being checked before the cars of its segment; otherwise it drifts
-    back towards the road by 0.1 when |offset| > 0.9. Overlap is |x1 - x2| <= (w1 + w2) * 0.6,
-    the game's interval test rearranged.
-    """
-    count = len(segs)
-    order = sorted(range(count), key=rel.__getitem__)  # stable: creation order within a segment
-    rank = [0] * count
-    for r, k in enumerate(order):
-        rank[k] = r
-    moved = False
-    for k in range(count):
-        speed, offset, width, segment = speeds[k], offsets[k], widths[k], segs[k]
-        blocker_i = (player_segment - segment) % n
-        if (0 < blocker_i < AI_LOOKAHEAD and speed > player_speed
+        if not (ahead < DRAW_DISTANCE + AI_LOOKAHEAD or ahead >= n - AI_BEHIND):
+            continue
+        speed, offset, width = speeds[k], offsets[k], widths[k]
+        # the nearest obstacle 1..19 segments ahead; the player before the cars of its segment
+        nearest = (player_segment - segment) % n
+        if (0 < nearest < AI_LOOKAHEAD and speed > player_speed
                 and abs(player_x - offset) <= (PLAYER_W + width) * 0.6):
-            blocker_x, blocker_speed = player_x, player_speed
+            obstacle_x, obstacle_speed = player_x, player_speed
         else:
-            blocker_i = AI_LOOKAHEAD
-        for hop in range(1, count):
-            j = order[(rank[k] + hop) % count]
+            nearest = AI_LOOKAHEAD
+        for j in blockers:  # all slower than this car
             i = (segs[j] - segment) % n
-            if i >= blocker_i:  # sorted by distance: nothing nearer follows
-                break
-            if i and speed > speeds[j] and abs(offset - offsets[j]) <= (width + widths[j]) * 0.6:
-                blocker_i, blocker_x, blocker_speed = i, offsets[j], speeds[j]
-                break
-        if blocker_i < AI_LOOKAHEAD:
-            change = steer_direction(offset, blocker_x) / blocker_i * (speed - blocker_speed) / MAX_SPEED
+            if 0 < i < nearest and abs(offset - offsets[j]) <= (width + widths[j]) * 0.6:
+                nearest, obstacle_x, obstacle_speed = i, offsets[j], speeds[j]
+        if nearest < AI_LOOKAHEAD:
+            offsets[k] = offset + (steer_direction(offset, obstacle_x) / nearest
+                                   * (speed - obstacle_speed) / MAX_SPEED)
         elif offset < -0.9:
-            change = 0.1
+            offsets[k] = offset + 0.1
         elif offset > 0.9:
-            change = -0.1
+            offsets[k] = offset - 0.1
         else:
             continue
-        offsets[k] = offset + change
-        moved = True
-    return moved
+        moved.append(k)
+    if moved:
+        traffic.offset[plan.index[moved]] = [offsets[k] for k in moved]
+    traffic.z += plan.dz
+    if plan.may_wrap:
+        np.subtract(traffic.z, length, out=traffic.z, where=traffic.z >= length)
+    for k, dz in enumerate(plan.dz_list):  # the same float operations as the numpy update
+        z = zs[k] + dz
+        zs[k] = z - length if z >= length else z
+    return [(zs[k], offsets[k], speeds[k], widths[k]) for k in plan.close
+            if int(zs[k] // SEGMENT_LENGTH) == player_segment]
 
 
 def step(track, player, traffic, keys, dt=STEP):

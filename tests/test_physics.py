@@ -167,3 +167,66 @@ def test_traffic_moves_and_wraps():
     traffic = one_car(STRAIGHT.length - 10.0, 0.0, 6000.0)
     P.step(STRAIGHT, P.PlayerState(), traffic, FASTER)
     assert traffic.z[0] == pytest.approx(90.0)
+
+
+def reference_update_cars(track, traffic, player_segment, player_x, player_speed, dt):
+    """updateCars written out the slow obvious way, with this port's documented semantics:
+    every car of the AI window looks 1..19 segments ahead (segments from before the update)
+    at the player, then at the cars of that segment in creation order; offsets change car by
+    car in creation order; then every car moves."""
+    n = track.n_segments
+    seg = [int(z // SEGMENT_LENGTH) for z in traffic.z]
+    width = traffic.width
+    for k in range(len(seg)):
+        ahead = (seg[k] - player_segment) % n
+        if not (ahead < P.DRAW_DISTANCE + P.AI_LOOKAHEAD or ahead >= n - P.AI_BEHIND):
+            continue
+        change = None
+        for i in range(1, P.AI_LOOKAHEAD):
+            s = (seg[k] + i) % n
+            if (s == player_segment and traffic.speed[k] > player_speed
+                    and P.overlap(player_x, 0.3, traffic.offset[k], width[k], 1.2)):
+                change = (P.steer_direction(traffic.offset[k], player_x) / i
+                          * (traffic.speed[k] - player_speed) / MAX_SPEED)
+                break
+            for j in range(len(seg)):
+                if (seg[j] == s and traffic.speed[k] > traffic.speed[j]
+                        and P.overlap(traffic.offset[k], width[k], traffic.offset[j], width[j], 1.2)):
+                    change = (P.steer_direction(traffic.offset[k], traffic.offset[j]) / i
+                              * (traffic.speed[k] - traffic.speed[j]) / MAX_SPEED)
+                    break
+            if change is not None:
+                break
+        if change is None:
+            change = 0.1 if traffic.offset[k] < -0.9 else -0.1 if traffic.offset[k] > 0.9 else 0.0
+        traffic.offset[k] += change
+    traffic.z += dt * traffic.speed
+    traffic.z[traffic.z >= track.length] -= track.length
+    return [(z, o) for z, o in zip(traffic.z, traffic.offset)
+            if int(z // SEGMENT_LENGTH) == player_segment]
+
+
+@pytest.mark.parametrize("name, n_cars", [("straight", 60), ("v2", 200), ("easy", 40)])
+def test_planned_car_updates_equal_the_reference(name, n_cars):
+    """The fast update (a plan of which cars can steer, rebuilt every 12 updates) gives exactly
+    the slow reference's offsets, positions and collision candidates."""
+    track = make_track(name)
+    rng = np.random.default_rng(0)
+    fast = P.make_traffic(track, np.random.default_rng(1), n_cars)
+    fast.offset *= 1.2  # some cars start beyond 0.9 and drift back
+    slow = replace(fast, z=fast.z.copy(), offset=fast.offset.copy())
+    player_z, steered = 10.0, 0
+    for _ in range(400):
+        player_z = (player_z + rng.uniform(0, 200)) % track.length
+        if rng.random() < 0.05:  # a collision puts the player back within its segment
+            player_z -= player_z % SEGMENT_LENGTH
+        segment = int(player_z // SEGMENT_LENGTH)
+        x, speed = rng.uniform(-1, 1), rng.uniform(0, MAX_SPEED)
+        before = slow.offset.copy()
+        here = P.update_cars(track, fast, segment, x, speed, STEP)
+        expected = reference_update_cars(track, slow, segment, x, speed, STEP)
+        steered += np.count_nonzero(slow.offset != before)
+        np.testing.assert_array_equal(fast.z, slow.z)
+        np.testing.assert_allclose(fast.offset, slow.offset, rtol=0, atol=1e-12)
+        assert [(z, pytest.approx(o)) for z, o, _, _ in here] == expected
+    assert steered > 50  # the scenario does exercise the AI
