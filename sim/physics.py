@@ -6,7 +6,9 @@ player moves with the speed from before this step; steering (left wins over righ
 drift; throttle/brake/coast; off-road deceleration and roadside-sprite collisions; car
 collisions (both against the segment found before the move); clamps; background rotation; lap
 timing. The player is plain Python floats (numpy on scalars is slow); the traffic is numpy
-arrays, with the Python steering AI run only for the cars near the player.
+arrays moved with one add per update, and the Python steering AI runs only for the few cars a
+_TrafficPlan (rebuilt every PLAN_STEPS updates from bounds on how far anything can move) says
+can have a reason to steer. That is an exact shortcut: tests compare it with a slow reference.
 
 Deviations from JavaScript Racer:
 - The car steering AI (updateCarOffset) runs only for cars from AI_BEHIND (20) segments behind
@@ -18,6 +20,10 @@ Deviations from JavaScript Racer:
   one by one, so later cars see earlier cars already moved), and the cars of a segment are
   visited in creation order (the game's per-segment lists are in order of arrival). Lateral
   offsets are still updated car by car in creation order, as in the game.
+- The AI's overlap test is written |x1 - x2| <= (w1 + w2) * 1.2 / 2, the game's interval
+  test rearranged (equal except for rounding exactly at the boundary).
+- Only the cars of the player's segment are tested for collisions, as in the game, but a car
+  is found there from its z after the move, not from the game's per-segment lists.
 - Collisions with roadside sprites are reported (the cs231n fork only flagged car collisions).
 - The player's lateral clamp is v4's +-3 on every track (v1-v3 clamp at +-2), and the
   background rotates by v4's rule (curve x distance moved) on every track (v2 used speedPercent).
@@ -255,7 +261,7 @@ def step(track, player, traffic, keys, dt=STEP):
     start_position = position
 
     cars_here = ()
-    if traffic is not None and len(traffic.z):
+    if traffic is not None and traffic.z.size:
         cars_here = update_cars(track, traffic, segment, x, speed, dt)
 
     position = increase(position, dt * speed, length)
@@ -276,7 +282,7 @@ def step(track, player, traffic, keys, dt=STEP):
     if x < -1 or x > 1:
         if speed > OFF_ROAD_LIMIT:
             speed += OFF_ROAD_DECEL * dt
-        first, last = track.sprite_start[segment], track.sprite_start[segment + 1]
+        first, last = track.sprite_start[segment:segment + 2].tolist()
         for offset, kind in zip(track.sprite_offset[first:last].tolist(),
                                 track.sprite_kind[first:last].tolist()):
             width = SPRITE_WIDTHS[kind]
@@ -298,9 +304,10 @@ def step(track, player, traffic, keys, dt=STEP):
     speed = min(max(speed, 0.0), MAX_SPEED)
 
     turned = curve * (position - start_position) / SEGMENT_LENGTH
-    player.sky_offset = increase(player.sky_offset, SKY_SPEED * turned, 1)
-    player.hill_offset = increase(player.hill_offset, HILL_SPEED * turned, 1)
-    player.tree_offset = increase(player.tree_offset, TREE_SPEED * turned, 1)
+    if turned:  # the background turns only on curves
+        player.sky_offset = increase(player.sky_offset, SKY_SPEED * turned, 1)
+        player.hill_offset = increase(player.hill_offset, HILL_SPEED * turned, 1)
+        player.tree_offset = increase(player.tree_offset, TREE_SPEED * turned, 1)
 
     if position > PLAYER_Z:
         if player.lap_time and start_position < PLAYER_Z:
