@@ -14,6 +14,7 @@ Here one frame is a handful of array operations instead:
 Screen rows/columns are covered when their pixel centre (i + 0.5) lies inside a shape, as on a
 canvas. The renderer draws straight at the requested size, 84x84 included.
 """
+import functools
 import math
 from dataclasses import dataclass
 
@@ -31,24 +32,52 @@ def _hex(colour):
     return tuple(int(colour[i:i + 2], 16) for i in (1, 3, 5))
 
 
-# Spec A9. Rows: COLOR_* of a segment; columns: grass, rumble, road, lane (DARK/START/FINISH
-# have no lane markers: their lane entry repeats the road colour).
+# Spec A9. Rows: COLOR_* of a segment; columns: grass, rumble, road, lane.
 GRASS, RUMBLE, ROAD, LANE = 0, 1, 2, 3
 PALETTE = np.zeros((4, 4, 3), dtype=np.float64)
 PALETTE[COLOR_LIGHT] = [_hex("#10AA10"), _hex("#555555"), _hex("#6B6B6B"), _hex("#CCCCCC")]
 PALETTE[COLOR_DARK] = [_hex("#009A00"), _hex("#BBBBBB"), _hex("#696969"), _hex("#696969")]
 PALETTE[COLOR_START] = [(255, 255, 255)] * 4
 PALETTE[COLOR_FINISH] = [(0, 0, 0)] * 4
-SKY = np.array(_hex("#72D7EE"), dtype=np.uint8)
+SKY = _hex("#72D7EE")  # the canvas behind the background
 FOG = np.array(_hex("#005108"), dtype=np.float64)
-RUMBLE_WIDTH = 1 / max(6, 2 * LANES)   # of the half-width
+RUMBLE_WIDTH = 1 / max(6, 2 * LANES)  # of the half-width
 LANE_WIDTH = 1 / max(32, 8 * LANES)   # of the half-width
+# A road row is 9 runs: grass, rumble, road, lane, road, lane, road, rumble, grass, split at
+# these multiples of the half-width from the centre (3 lanes: markers at -1/3 and +1/3).
+LANE_CENTRES = [-1 + k * 2 / LANES for k in range(1, LANES)]
+EDGES = np.array([-1 - RUMBLE_WIDTH, -1]
+                 + [c + s * LANE_WIDTH / 2 for c in LANE_CENTRES for s in (-1, 1)]
+                 + [1, 1 + RUMBLE_WIDTH])
+RUNS = [GRASS, RUMBLE, ROAD] + [LANE, ROAD] * (LANES - 1) + [RUMBLE, GRASS]
+N_AHEAD = np.arange(DRAW_DISTANCE)
+FOG_FACTOR = np.exp(-FOG_DENSITY * (N_AHEAD / DRAW_DISTANCE) ** 2)  # exponentialFog(n/D)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 PLAYER_SCALE = CAMERA_DEPTH / PLAYER_Z
 KIND = {name: i for i, name in enumerate(SPRITE_NAMES)}
 # draw-order slots inside one segment: cars, then roadside sprites, then the player (spec A8.6)
 CAR_SLOT, SPRITE_SLOT, PLAYER_SLOT = 0, 1 << 20, 1 << 21
 SEGMENT_SLOTS = 1 << 22
+
+
+def pack(rgb):
+    """uint8 RGB (..., 3) -> uint32 pixels whose bytes in memory are R, G, B, 255."""
+    rgb = np.asarray(rgb, dtype=np.uint32)
+    return rgb[..., 0] | rgb[..., 1] << 8 | rgb[..., 2] << 16 | np.uint32(255) << 24
+
+
+def _run_colours():
+    """(D, 4, 9) packed colour of each run of a road row, per distance n (fog) and COLOR_*;
+    only LIGHT has lane markers, elsewhere they are road."""
+    fog = FOG_FACTOR[:, None, None]
+    fogged = np.floor(PALETTE[None] * fog[..., None] + FOG * (1 - fog[..., None]) + 0.5)
+    runs = np.array([RUNS if band == COLOR_LIGHT else [ROAD if r == LANE else r for r in RUNS]
+                     for band in range(4)])
+    return pack(fogged[:, np.arange(4)[:, None], runs])
+
+
+RUN_COLOURS = _run_colours()
+SKY_PIXEL = pack(SKY)
 
 
 def js_round(x):
@@ -64,125 +93,162 @@ def to_gray(rgb):
     return np.floor(rgb @ LUMA + 0.5).astype(np.uint8)[..., None]
 
 
+class RoadArrays:
+    """Per-track arrays laid out so the DRAW_DISTANCE segments ahead of any base segment are
+    plain slices [base:base+D] (the first D segments are appended after the last one)."""
+
+    def __init__(self, track):
+        n = track.n_segments
+        if n <= DRAW_DISTANCE:
+            raise ValueError(f"track {track.name!r} has {n} segments; the renderer needs more "
+                             f"than DRAW_DISTANCE = {DRAW_DISTANCE}")
+        wrap = np.arange(n + DRAW_DISTANCE) % n
+        self.n_segments, self.length = n, track.length
+        self.y1, self.y2 = track.y1, track.y2
+        self.curve = track.curve[wrap]
+        self.segment = wrap
+        self.world_y = np.stack((track.y1[wrap], track.y2[wrap]))
+        self.world_z = np.stack((wrap * float(SEGMENT_LENGTH), (wrap + 1) * float(SEGMENT_LENGTH)))
+        self.color = track.color[wrap].astype(np.int64)
+
+
 @dataclass
 class Projection:
     """The screen geometry of the DRAW_DISTANCE segments ahead of the camera (n = 0 is the
-    camera's own segment). Edge 1 is a segment's near edge p1, edge 2 its far edge p2."""
-    segment: np.ndarray    # int64 (D,) track index of segment n
-    camera_z1: np.ndarray  # p1.camera.z
-    camera_y1: np.ndarray  # p1.camera.y
-    camera_y2: np.ndarray
-    scale1: np.ndarray     # p1.screen.scale = CAMERA_DEPTH / p1.camera.z
-    scale2: np.ndarray
-    x1: np.ndarray         # screen x of the road centre (rounded like the game)
-    y1: np.ndarray         # screen y
-    w1: np.ndarray         # screen half-width of the road
-    x2: np.ndarray
-    y2: np.ndarray
-    w2: np.ndarray
-    fog: np.ndarray        # exponentialFog(n / DRAW_DISTANCE)
+    camera's own segment). Row 0 of each (2, D) array is the near edge p1, row 1 the far edge
+    p2; screen values are rounded like the game's (JS Math.round)."""
+    base: int              # track index of segment n = 0
+    camera_z: np.ndarray   # (2, D) p.camera.z
+    camera_y: np.ndarray   # (2, D) p.camera.y
+    scale: np.ndarray      # (2, D) p.screen.scale = CAMERA_DEPTH / p.camera.z
+    x: np.ndarray          # (2, D) screen x of the road centre
+    y: np.ndarray          # (2, D) screen y
+    w: np.ndarray          # (2, D) screen half-width of the road
     player_n: int          # n of the player's segment
     player_percent: float  # how far the player is through its segment
     player_y: float        # world height of the road under the player
 
 
-def project(track, position, player_x, width, height):
-    """Project segments base..base+D-1 like spec A8 steps 1-5 (all n at once)."""
-    n_segments = track.n_segments
-    base = int(position // SEGMENT_LENGTH) % n_segments
+def project(road, position, player_x, width, height):
+    """Project segments base..base+D-1 like spec A8 steps 1-5, all n at once (road: RoadArrays)."""
+    base = int(position // SEGMENT_LENGTH) % road.n_segments
     base_percent = (position % SEGMENT_LENGTH) / SEGMENT_LENGTH
     player_z = position + PLAYER_Z
-    player_segment = int(player_z // SEGMENT_LENGTH) % n_segments
+    player_segment = int(player_z // SEGMENT_LENGTH) % road.n_segments
     player_percent = (player_z % SEGMENT_LENGTH) / SEGMENT_LENGTH
-    y1, y2 = track.y1[player_segment], track.y2[player_segment]
+    y1, y2 = float(road.y1[player_segment]), float(road.y2[player_segment])
     player_y = y1 + (y2 - y1) * player_percent
+    ahead = slice(base, base + DRAW_DISTANCE)
 
-    n = np.arange(DRAW_DISTANCE)
-    segment = (base + n) % n_segments
-    # x += dx; dx += curve, summed in the game's order (cumsum adds sequentially)
-    dx = np.cumsum(np.concatenate(([-track.curve[base] * base_percent], track.curve[segment[:-1]])))
-    x = np.cumsum(np.concatenate(([0.0], dx[:-1])))
-    camera_x = player_x * ROAD_WIDTH - x
-    camera_z = position - np.where(segment < base, track.length, 0)
-    camera_y = player_y + CAMERA_HEIGHT
+    # x += dx; dx += curve, in the game's order (cumsum adds sequentially)
+    increments = np.empty(DRAW_DISTANCE)
+    increments[0] = -road.curve[base] * base_percent
+    increments[1:] = road.curve[base:base + DRAW_DISTANCE - 1]
+    dx = np.cumsum(increments)
+    x = np.empty(DRAW_DISTANCE)
+    x[0] = 0.0
+    np.cumsum(dx[:-1], out=x[1:])
+    camera_x = np.empty((2, DRAW_DISTANCE))
+    cam_x = player_x * ROAD_WIDTH - x          # the game's camX of p1; p2 uses cam_x - dx
+    np.negative(cam_x, out=camera_x[0])
+    np.subtract(dx, cam_x, out=camera_x[1])
+    camera_y = road.world_y[:, ahead] - (player_y + CAMERA_HEIGHT)
+    if base + DRAW_DISTANCE > road.n_segments:  # looped segments: camZ = position - length
+        camera_z = road.world_z[:, ahead] - (position - road.length
+                                             * (road.segment[ahead] < base))
+    else:
+        camera_z = road.world_z[:, ahead] - position
+    if base_percent == 0:  # p1 of n = 0 sits exactly at the camera (the game divides by
+        camera_z[0, 0] = np.inf  # zero there); it is never drawn, so give it scale 0
+        scale = CAMERA_DEPTH / camera_z
+        camera_z[0, 0] = 0.0
+    else:
+        scale = CAMERA_DEPTH / camera_z
+    sx = scale * camera_x
+    sx *= width / 2
+    sx += width / 2
+    sx += 0.5
+    np.floor(sx, out=sx)
+    sy = scale * camera_y
+    sy *= height / 2
+    np.subtract(height / 2, sy, out=sy)
+    sy += 0.5
+    np.floor(sy, out=sy)
+    sw = scale * ROAD_WIDTH
+    sw *= width
+    sw /= 2
+    sw += 0.5
+    np.floor(sw, out=sw)
+    return Projection(base, camera_z, camera_y, scale, sx, sy, sw,
+                      int((player_segment - base) % road.n_segments), player_percent, player_y)
 
-    def edge(world_x_minus_cam, world_y, world_z):
-        camera_y_edge = world_y - camera_y
-        cz = world_z - camera_z
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale = CAMERA_DEPTH / cz
-            sx = js_round(width / 2 + scale * world_x_minus_cam * width / 2)
-            sy = js_round(height / 2 - scale * camera_y_edge * height / 2)
-            sw = js_round(scale * ROAD_WIDTH * width / 2)
-        return cz, camera_y_edge, scale, sx, sy, sw
 
-    cz1, cy1, s1, x1, sy1, w1 = edge(0.0 - camera_x, track.y1[segment],
-                                     segment * float(SEGMENT_LENGTH))
-    _, cy2, s2, x2, sy2, w2 = edge(0.0 - (camera_x - dx), track.y2[segment],
-                                   (segment + 1) * float(SEGMENT_LENGTH))
-    fog = np.exp(-FOG_DENSITY * (n / DRAW_DISTANCE) ** 2)
-    return Projection(segment, cz1, cy1, cy2, s1, s2, x1, sy1, w1, x2, sy2, w2, fog,
-                      int((player_segment - base) % n_segments), player_percent, player_y)
+def _spans(starts, counts):
+    """For runs of consecutive integers starting at `starts` with lengths `counts` (> 0):
+    (which run each element belongs to, the element's value), concatenated."""
+    run = np.repeat(np.arange(len(counts)), counts)
+    value = np.arange(len(run)) - np.repeat(np.cumsum(counts) - counts - starts, counts)
+    return run, value
 
 
 def visible_segments(proj, height):
-    """The game's hill test and the canvas's painting order, as arrays.
+    """The game's hill test and the canvas's painting order.
 
-    Returns (drawn, clip, row_owner): drawn (D,) bool, segments whose road polygon is drawn;
-    clip (D,) the game's segment.clip (maxy when segment n came up); row_owner (height,) the n
-    of the segment painted last on each row, -1 where only the background shows.
+    Returns (drawn, maxy, row_owner): drawn, the n of the segments whose road polygon is drawn
+    (ascending); maxy, the game's maxy after each of them (their p1.screen.y, v4); row_owner
+    (height,) the n of the segment painted last on each row, -1 where only background shows.
     """
-    candidate = (proj.camera_z1 > CAMERA_DEPTH) & (proj.y2 < proj.y1)
-    candidates = np.flatnonzero(candidate)
-    tops = proj.y2[candidates].astype(np.int64).tolist()
-    bottoms = proj.y1[candidates].astype(np.int64).tolist()
-    # maxy only ever changes at a drawn segment and is set to its p1.screen.y (v4), which may
-    # rise again after a crest, so this is a short scan over the candidates, not a cummin.
-    drawn_n, drawn_bottom = [], []
+    top, bottom = proj.y[1], proj.y[0]
+    candidates = np.flatnonzero((proj.camera_z[0] > CAMERA_DEPTH) & (top < bottom))
+    # maxy only changes at a drawn segment and becomes its p1.screen.y (v4), which can rise
+    # again past a crest, so this is a scan over the (few dozen) candidates, not a cummin.
+    drawn, drawn_maxy = [], []
     row_owner = [-1] * height
     maxy = height
-    for n, top, bottom in zip(candidates.tolist(), tops, bottoms):
-        if top < maxy:
-            drawn_n.append(n)
-            drawn_bottom.append(bottom)
-            maxy = bottom
-            lo, hi = max(top, 0), min(bottom, height)
-            if lo < hi:  # a farther segment paints over whatever was there
-                row_owner[lo:hi] = [n] * (hi - lo)
-    drawn = np.zeros(DRAW_DISTANCE, dtype=bool)
-    drawn[drawn_n] = True
-    last_drawn_before = np.searchsorted(np.array(drawn_n, dtype=np.int64),
-                                        np.arange(DRAW_DISTANCE), side="left") - 1
-    clip = np.where(last_drawn_before >= 0,
-                    np.array(drawn_bottom + [0], dtype=np.float64)[last_drawn_before], height)
-    return drawn, clip, np.array(row_owner, dtype=np.int64)
+    for n, t, b in zip(candidates.tolist(), top[candidates].astype(np.int64).tolist(),
+                       bottom[candidates].astype(np.int64).tolist()):
+        if t < maxy:
+            drawn.append(n)
+            drawn_maxy.append(b)
+            maxy = b
+            if t < 0:
+                t = 0
+            if b > height:
+                b = height
+            if t < b:  # a farther segment paints over whatever was there
+                row_owner[t:b] = [n] * (b - t)
+    return drawn, drawn_maxy, np.array(row_owner, dtype=np.int64)
+
+
+def segment_clip(drawn, drawn_maxy, height, n):
+    """The game's segment.clip of segments n: maxy when the road pass came to them."""
+    last_drawn_before = np.searchsorted(drawn, n, side="left") - 1
+    return np.array(drawn_maxy + [height], dtype=np.float64)[last_drawn_before]
 
 
 def road_rows(proj, row_owner):
     """Per road row: (rows, n, centre, half_width) interpolated at the row's pixel centre."""
     rows = np.flatnonzero(row_owner >= 0)
     n = row_owner[rows]
-    top, bottom = proj.y2[n], proj.y1[n]
+    top, bottom = proj.y[1, n], proj.y[0, n]
     t = (bottom - (rows + 0.5)) / (bottom - top)  # 0 at the near edge, 1 at the far edge
-    centre = proj.x1[n] + (proj.x2[n] - proj.x1[n]) * t
-    half_width = proj.w1[n] + (proj.w2[n] - proj.w1[n]) * t
+    x1, w1 = proj.x[0, n], proj.w[0, n]
+    centre = x1 + (proj.x[1, n] - x1) * t
+    half_width = w1 + (proj.w[1, n] - w1) * t
     return rows, n, centre, half_width
 
 
-def classify_road(columns, centre, half_width, light):
-    """(R, W) GRASS/RUMBLE/ROAD/LANE of pixel centres `columns` in rows with the given road
-    centre and half-width; lane markers only where `light` (the LIGHT colour band)."""
-    offset = columns[None, :] - centre[:, None]
-    distance = np.abs(offset)
-    half = half_width[:, None]
-    cls = np.where(distance < half, ROAD, np.where(distance < half * (1 + RUMBLE_WIDTH),
-                                                   RUMBLE, GRASS))
-    lane = np.zeros_like(distance, dtype=bool)
-    for k in range(1, LANES):
-        marker = offset + half - k * (2 * half / LANES)
-        lane |= np.abs(marker) < half * LANE_WIDTH / 2
-    cls[lane & light[:, None]] = LANE
-    return cls
+def road_runs(centre, half_width, width):
+    """(R, 9) pixel counts of the runs grass, rumble, road, lane, road, lane, road, rumble,
+    grass across each row: a column is inside a shape when its centre (c + 0.5) is."""
+    edges = centre[:, None] + half_width[:, None] * EDGES
+    edges -= 0.5
+    np.ceil(edges, out=edges)
+    bounds = np.empty((len(centre), len(EDGES) + 2), dtype=np.int64)
+    bounds[:, 0], bounds[:, -1] = 0, width
+    np.minimum(np.maximum(edges, 0, out=edges), width, out=edges)
+    bounds[:, 1:-1] = edges
+    return bounds[:, 1:] - bounds[:, :-1]
 
 
 def _mip_levels(bitmap):
@@ -205,50 +271,49 @@ def _mip_levels(bitmap):
 
 class SpriteAtlas:
     """All sprite bitmaps and their mip levels flattened into one pixel array, so a batch of
-    sprites of different kinds and sizes is sampled with a single gather."""
+    sprites of different kinds and sizes is sampled with a single gather. Per (kind, level)
+    tables are indexed by kind * depth + level (kinds with fewer levels repeat their last)."""
 
     def __init__(self):
-        chunks, self.levels = [], []
+        chunks, base, widths, heights, counts = [], [], [], [], []
         offset = 0
-        self.base, self.width, self.height = [], [], []
         for name in SPRITE_NAMES:
             levels = _mip_levels(sprites.sprite(name))
-            self.base.append([]), self.width.append([]), self.height.append([])
+            base.append([]), widths.append([]), heights.append([])
             for level in levels:
-                self.base[-1].append(offset)
-                self.height[-1].append(level.shape[0])
-                self.width[-1].append(level.shape[1])
+                base[-1].append(offset)
+                heights[-1].append(level.shape[0])
+                widths[-1].append(level.shape[1])
                 chunks.append(level.reshape(-1, 4))
                 offset += level.shape[0] * level.shape[1]
-            self.levels.append(len(levels))
+            counts.append(len(levels))
         pixels = np.concatenate(chunks)
-        self.rgb = np.ascontiguousarray(pixels[:, :3])
+        self.colour = pack(pixels[:, :3])
         self.opaque = pixels[:, 3] > 0
-        depth = max(self.levels)
-        pad = lambda rows: np.array([r + [r[-1]] * (depth - len(r)) for r in rows], dtype=np.int64)
-        self.base, self.width, self.height = pad(self.base), pad(self.width), pad(self.height)
-        self.max_level = np.array(self.levels, dtype=np.int64) - 1
+        self.depth = depth = max(counts)
+        pad = lambda rows: np.array([r + [r[-1]] * (depth - len(r)) for r in rows],
+                                    dtype=np.int64).ravel()
+        self.base = pad(base)
+        self.size = np.stack((pad(widths), pad(heights)))  # (2, kinds * depth)
+        self.max_level = np.array(counts, dtype=np.int64) - 1
         self.source_w = np.array([SPRITE_SIZES[name][0] for name in SPRITE_NAMES], dtype=np.float64)
         self.source_h = np.array([SPRITE_SIZES[name][1] for name in SPRITE_NAMES], dtype=np.float64)
 
 
-_ATLAS = None
-
-
+@functools.cache
 def sprite_atlas():
-    global _ATLAS
-    if _ATLAS is None:
-        _ATLAS = SpriteAtlas()
-    return _ATLAS
+    return SpriteAtlas()
 
 
-def _resize_layer(strip, width, height):
-    """A background strip resampled to (height, 2*width) and tiled to 3*width so any rotation
-    of the visible half-width is a plain slice."""
-    image = Image.fromarray(strip).resize((2 * width, height), Image.Resampling.BOX)
+@functools.cache
+def background_layer(name, width, height):
+    """Background strip `name` resampled to (height, 2*width), packed, and tiled to 3*width so
+    any rotation of its visible half is a plain slice: (pixels, opaque)."""
+    image = Image.fromarray(sprites.background(name)).resize((2 * width, height),
+                                                             Image.Resampling.BOX)
     rgba = np.asarray(image)
-    tiled = np.concatenate([rgba, rgba[:, :width]], axis=1)
-    return np.ascontiguousarray(tiled[..., :3]), tiled[..., 3] >= 128
+    rgba = np.concatenate([rgba, rgba[:, :width]], axis=1)
+    return pack(rgba[..., :3]), rgba[..., 3] >= 128
 
 
 def format_lap_time(seconds):
@@ -261,173 +326,233 @@ def format_lap_time(seconds):
 
 
 class Renderer:
-    """Draws the track from a PlayerState (+ Traffic) at any screen size."""
+    """Draws the track from a PlayerState (+ Traffic) straight at any screen size.
+
+    Everything that does not change between frames (per-track slices, sprite sizes in screen
+    units, resampled background strips, the sprite atlas) is prepared here once.
+    """
 
     def __init__(self, track, width, height, *, human=False):
         for name, value in (("width", width), ("height", height)):
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if track.n_segments <= DRAW_DISTANCE:
-            raise ValueError(f"track {track.name!r} has {track.n_segments} segments; the "
-                             f"renderer needs more than DRAW_DISTANCE = {DRAW_DISTANCE}")
-        self.track, self.width, self.height, self.human = track, int(width), int(height), human
-        self.resolution = self.height / 480
-        self.columns = np.arange(self.width) + 0.5
-        self.layers = [(_resize_layer(sprites.background(name), self.width, self.height), speed)
-                       for name, speed in (("sky", SKY_SPEED), ("hills", HILL_SPEED),
-                                           ("trees", TREE_SPEED))]
+        width, height = int(width), int(height)
+        self.road = RoadArrays(track)
+        self.track, self.width, self.height, self.human = track, width, height, human
+        self.resolution = height / 480
+        self.layers = [(*background_layer(name, width, height), speed) for name, speed in
+                       (("sky", SKY_SPEED), ("hills", HILL_SPEED), ("trees", TREE_SPEED))]
         self.atlas = sprite_atlas()
-        segments = np.arange(track.n_segments)
-        self.sprite_segment = np.repeat(segments, np.diff(track.sprite_start))
-        self.sprite_rank = np.arange(len(track.sprite_kind)) - track.sprite_start[self.sprite_segment]
-        self.sprite_kind = track.sprite_kind.astype(np.int64)
-        self.frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        # sprite pixels per unit of projected scale (spec A8 Render.sprite: uses W/2, not H)
+        self.world_to_screen = width / 2 * SPRITE_SCALE * ROAD_WIDTH
+        self.kind_w = self.atlas.source_w * self.world_to_screen
+        self.kind_h = self.atlas.source_h * self.world_to_screen
+        self._prepare_roadside(track)
+        self.frame_pixels = np.empty((height, width), dtype=np.uint32)
+        self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(height, width, 4)
+        self.frame = np.empty((height, width, 3), dtype=np.uint8)
         self.font = ImageFont.load_default() if human else None
+        self.screen_limit = np.array([[width], [height]])  # (2, 1) columns, rows
+        self.player_cache = {}  # sprite kind -> its opaque pixels at the top of the screen
+
+    def _prepare_roadside(self, track):
+        """Roadside sprites by unwrapped segment 0..N+D-1 (the first D segments' sprites are
+        repeated after the last), so those of segments base+1..base+D-1 are one slice."""
+        n, m = track.n_segments, len(track.sprite_kind)
+        segment = np.repeat(np.arange(n), np.diff(track.sprite_start))
+        repeated = int(track.sprite_start[DRAW_DISTANCE])
+        self.sprite_start = np.concatenate([track.sprite_start,
+                                            track.sprite_start[1:DRAW_DISTANCE + 1] + m])
+        self.sprite_segment = np.concatenate([segment, segment[:repeated] + n])
+        again = lambda a: np.concatenate([a, a[:repeated]])
+        kind = again(track.sprite_kind.astype(np.int64))
+        offset = again(track.sprite_offset)
+        self.sprite_kind = kind
+        self.sprite_w, self.sprite_h = self.kind_w[kind], self.kind_h[kind]
+        self.sprite_shift = offset * ROAD_WIDTH * self.width / 2  # screen x per unit scale
+        self.sprite_align = np.where(offset < 0, -1.0, 0.0)  # extends left of X when offset < 0
+        rank = np.arange(m) - track.sprite_start[segment]
+        self.sprite_order = SPRITE_SLOT + again(rank)
 
     # --- passes ---
-    def _background(self, player, player_y, out):
-        out[:] = SKY  # the canvas behind the layers
-        for (rgb, opaque), speed, rotation in zip(
-                (layer for layer, _ in self.layers), (speed for _, speed in self.layers),
-                (player.sky_offset, player.hill_offset, player.tree_offset)):
-            shift = int(js_round(self.resolution * speed * player_y))
+    def _background(self, player, player_y, rows, out):
+        """Sky, hills and trees (spec A8 "Background") on the first `rows` rows of `out`."""
+        out[:rows] = SKY_PIXEL  # the canvas behind the layers
+        for (pixels, opaque, speed), rotation in zip(
+                self.layers, (player.sky_offset, player.hill_offset, player.tree_offset)):
+            shift = int(math.floor(self.resolution * speed * player_y + 0.5))
             start = int(math.floor(2 * self.width * rotation)) % (2 * self.width)
-            dst = slice(max(shift, 0), min(self.height + shift, self.height))
-            src = slice(dst.start - shift, dst.stop - shift)
-            if dst.start >= dst.stop:
+            lo, hi = max(shift, 0), min(self.height + shift, rows)
+            if lo >= hi:
                 continue
-            window = (src, slice(start, start + self.width))
-            np.copyto(out[dst], rgb[window], where=opaque[window][..., None])
+            window = (slice(lo - shift, hi - shift), slice(start, start + self.width))
+            np.copyto(out[lo:hi], pixels[window], where=opaque[window])
 
     def _road(self, proj, row_owner, out):
         rows, n, centre, half_width = road_rows(proj, row_owner)
         if not len(rows):
             return
-        band = self.track.color[proj.segment[n]].astype(np.int64)
-        cls = classify_road(self.columns, centre, half_width, band == COLOR_LIGHT)
-        fog = proj.fog[n][:, None, None]
-        colours = np.floor(PALETTE[band] * fog + FOG * (1 - fog) + 0.5).astype(np.uint8)
-        out[rows] = colours[np.arange(len(rows))[:, None], cls]
+        runs = road_runs(centre, half_width, self.width)
+        colours = RUN_COLOURS[n, self.road.color[proj.base + n]]
+        out[rows] = np.repeat(colours.ravel(), runs.ravel()).reshape(len(rows), self.width)
 
-    def _instances(self, proj, clip, player, traffic):
-        """Every sprite, car and the player as arrays: kind, left x, top y, width, height,
-        clip row and draw priority (higher = drawn later)."""
-        half_screen = self.width / 2
-        world_to_screen = half_screen * SPRITE_SCALE * ROAD_WIDTH
+    def _instances(self, proj, drawn, drawn_maxy, traffic):
+        """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, origin (2, I)
+        left x and top y, size (2, I) width and height, clip row, draw priority (higher = drawn
+        later = nearer); None if there are none.
+        n = 0 never gets its sprites or cars drawn (spec A12.5)."""
         parts = []
-        # roadside sprites on segments n = 1..D-1 (n = 0 is never drawn, spec A12.5)
-        first = proj.segment[1]
-        last = first + DRAW_DISTANCE - 2
-        start = self.track.sprite_start
-        n_seg = self.track.n_segments
-        rows = np.arange(start[first], start[min(last, n_seg - 1) + 1])
-        if last >= n_seg:
-            rows = np.concatenate([rows, np.arange(start[0], start[last - n_seg + 1])])
-        if len(rows):
-            n = (self.sprite_segment[rows] - proj.segment[0]) % n_seg
-            kind = self.sprite_kind[rows]
-            offset = self.track.sprite_offset[rows]
-            scale = proj.scale1[n]
-            w = self.atlas.source_w[kind] * scale * world_to_screen
-            h = self.atlas.source_h[kind] * scale * world_to_screen
-            x = proj.x1[n] + scale * offset * ROAD_WIDTH * half_screen
-            x = x + w * np.where(offset < 0, -1.0, 0.0)
-            parts.append((kind, x, proj.y1[n] - h, w, h, clip[n],
-                          (DRAW_DISTANCE - n) * SEGMENT_SLOTS + SPRITE_SLOT + self.sprite_rank[rows]))
+        rows = slice(self.sprite_start[proj.base + 1], self.sprite_start[proj.base + DRAW_DISTANCE])
+        if rows.start < rows.stop:
+            n = self.sprite_segment[rows] - proj.base
+            scale = proj.scale[0, n]
+            w, h = self.sprite_w[rows] * scale, self.sprite_h[rows] * scale
+            x = proj.x[0, n] + scale * self.sprite_shift[rows] + w * self.sprite_align[rows]
+            parts.append((n, self.sprite_kind[rows], x, proj.y[0, n] - h, w, h,
+                          self.sprite_order[rows]))
         if traffic is not None and len(traffic.z):
-            segment = (traffic.z // SEGMENT_LENGTH).astype(np.int64) % n_seg
-            n = (segment - proj.segment[0]) % n_seg
+            n = (traffic.z // SEGMENT_LENGTH).astype(np.int64) - proj.base
+            n %= self.road.n_segments
             near = np.flatnonzero((n >= 1) & (n < DRAW_DISTANCE))
             if len(near):
                 n = n[near]
                 percent = (traffic.z[near] % SEGMENT_LENGTH) / SEGMENT_LENGTH
                 kind = traffic.kind[near].astype(np.int64)
-                lerp = lambda a, b: a[n] + (b[n] - a[n]) * percent
-                scale = lerp(proj.scale1, proj.scale2)
-                w = self.atlas.source_w[kind] * scale * world_to_screen
-                h = self.atlas.source_h[kind] * scale * world_to_screen
-                x = lerp(proj.x1, proj.x2) + scale * traffic.offset[near] * ROAD_WIDTH * half_screen
-                parts.append((kind, x - w / 2, lerp(proj.y1, proj.y2) - h, w, h, clip[n],
-                              (DRAW_DISTANCE - n) * SEGMENT_SLOTS + CAR_SLOT + near))
-        kind = KIND[self._player_pose(proj, player)]
-        w = self.atlas.source_w[kind] * PLAYER_SCALE * world_to_screen
-        h = self.atlas.source_h[kind] * PLAYER_SCALE * world_to_screen
-        n = proj.player_n
-        camera_y = proj.camera_y1[n] + (proj.camera_y2[n] - proj.camera_y1[n]) * proj.player_percent
-        y = self.height / 2 - PLAYER_SCALE * camera_y * self.height / 2
-        y += player.bounce * self.resolution
-        parts.append((np.array([kind]), np.array([half_screen - w / 2]), np.array([y - h]),
-                      np.array([w]), np.array([h]), np.array([np.inf]),
-                      np.array([(DRAW_DISTANCE - n) * SEGMENT_SLOTS + PLAYER_SLOT])))
-        return [np.concatenate(column) for column in zip(*parts)]
+                lerp = lambda a: a[0, n] + (a[1, n] - a[0, n]) * percent
+                scale = lerp(proj.scale)
+                w, h = self.kind_w[kind] * scale, self.kind_h[kind] * scale
+                x = lerp(proj.x) + scale * traffic.offset[near] * (ROAD_WIDTH * self.width / 2)
+                parts.append((n, kind, x - w / 2, lerp(proj.y) - h, w, h, CAR_SLOT + near))
+        if not parts:
+            return None
+        n, kind, x, y, w, h, slot = (parts[0] if len(parts) == 1 else
+                                     [np.concatenate(column) for column in zip(*parts)])
+        clip = segment_clip(drawn, drawn_maxy, self.height, n)
+        return (kind, np.stack((x, y)), np.stack((w, h)), clip,
+                (DRAW_DISTANCE - n) * SEGMENT_SLOTS + slot)
 
     def _player_pose(self, proj, player):
         steer = player.steer * player.speed
-        segment = proj.segment[proj.player_n]
-        uphill = self.track.y2[segment] - self.track.y1[segment] > 0
+        segment = self.road.segment[proj.base + proj.player_n]
+        uphill = self.road.y2[segment] > self.road.y1[segment]
         turn = "LEFT" if steer < 0 else "RIGHT" if steer > 0 else "STRAIGHT"
         return f"PLAYER_UPHILL_{turn}" if uphill else f"PLAYER_{turn}"
 
-    def _sprites(self, instances, out):
-        kind, x, y, w, h, clip, priority = instances
-        # covered pixels: centres inside [x, x+w) x [y, min(y+h, clip))
-        c0 = np.clip(np.ceil(x - 0.5), 0, self.width).astype(np.int64)
-        c1 = np.clip(np.ceil(x + w - 0.5), 0, self.width).astype(np.int64)
-        r0 = np.clip(np.ceil(y - 0.5), 0, self.height).astype(np.int64)
-        r1 = np.clip(np.ceil(np.minimum(y + h, clip) - 0.5), 0, self.height).astype(np.int64)
-        keep = np.flatnonzero((c1 > c0) & (r1 > r0))
-        if not len(keep):
-            return
-        keep = keep[np.argsort(priority[keep], kind="stable")]
-        kind, x, y, w, h = kind[keep], x[keep], y[keep], w[keep], h[keep]
-        nc, nr = (c1 - c0)[keep], (r1 - r0)[keep]
-        c0, r0 = c0[keep], r0[keep]
-        count = nc * nr
-        # mip level: the largest reduction still at least as big as the drawn sprite
+    def _player_pixels(self, proj, player):
+        """Spec A8.7: the player's sprite centred at W/2, standing on the road height under the
+        player (always the bottom row: the camera rides CAMERA_HEIGHT above it), bounced.
+        Returns (priority, pixel, source) of its opaque pixels, from a per-pose cache: the
+        size never changes, so only the (rounded) row it starts on moves."""
+        kind = KIND[self._player_pose(proj, player)]
+        n, p = proj.player_n, proj.player_percent
+        camera_y = proj.camera_y[0, n] + (proj.camera_y[1, n] - proj.camera_y[0, n]) * p
+        bottom = self.height / 2 - PLAYER_SCALE * camera_y * self.height / 2
+        bottom += player.bounce * self.resolution
+        if kind not in self.player_cache:
+            w, h = self.kind_w[kind] * PLAYER_SCALE, self.kind_h[kind] * PLAYER_SCALE
+            rows = math.ceil(h - 0.5)
+            _, pixel, source = self._sample(np.array([kind]), np.array([[(self.width - w) / 2],
+                                                                        [0.0]]),
+                                            np.array([[w], [h]]), np.array([np.inf]), rows)
+            opaque = self.atlas.opaque[source]
+            self.player_cache[kind] = (pixel[opaque], source[opaque],
+                                       pixel[opaque] // self.width, rows)
+        pixel, source, row, rows = self.player_cache[kind]
+        top = math.floor(bottom - rows + 0.5)
+        first, last = np.searchsorted(row, [-top, self.height - top])  # rows on screen
+        priority = (DRAW_DISTANCE - n) * SEGMENT_SLOTS + PLAYER_SLOT
+        return priority, pixel[first:last] + top * self.width, source[first:last]
+
+    def _sample(self, kind, origin, size, clip, screen_rows):
+        """Nearest-neighbour sampling of instances: origin (2, I) left x and top y, size (2, I)
+        width and height, clip (I,) bottom clip row, on the first `screen_rows` rows of the
+        screen; a pixel is covered when its centre is inside. Returns (pixels per instance,
+        pixel index, atlas index) of every covered pixel, grouped by instance in order."""
         atlas = self.atlas
-        level = np.floor(np.log2(np.maximum(atlas.source_w[kind] / w, 1.0))).astype(np.int64)
-        level = np.minimum(level, atlas.max_level[kind])
-        base = atlas.base[kind, level]
-        lw, lh = atlas.width[kind, level], atlas.height[kind, level]
-        # one entry per covered pixel, instances in drawing order
-        instance = np.repeat(np.arange(len(keep)), count)
-        local = np.arange(len(instance)) - np.repeat(np.cumsum(count) - count, count)
-        ncol = nc[instance]
-        row = local // ncol
-        col = local - row * ncol + c0[instance]
-        row += r0[instance]
-        u = ((col + 0.5 - x[instance]) * (lw / w)[instance]).astype(np.int64)
-        v = ((row + 0.5 - y[instance]) * (lh / h)[instance]).astype(np.int64)
-        source = base[instance] + np.minimum(v, lh[instance] - 1) * lw[instance] \
-            + np.minimum(u, lw[instance] - 1)
-        opaque = np.flatnonzero(atlas.opaque[source])
-        pixel = row[opaque] * self.width + col[opaque]
-        # the last-drawn opaque entry of each pixel wins (= painting back to front)
+        first = np.ceil(origin - 0.5)
+        np.maximum(first, 0, out=first)
+        end = origin + size
+        np.minimum(end[1], clip, out=end[1])
+        end -= 0.5
+        np.ceil(end, out=end)
+        np.minimum(end, self.screen_limit if screen_rows == self.height else
+                   np.array([[self.width], [screen_rows]]), out=end)
+        first = first.astype(np.int64)
+        count = end.astype(np.int64) - first  # (2, I) covered columns, covered rows
+        np.maximum(count, 0, out=count)
+        # mip level: the smallest reduction still at least as wide as the drawn sprite
+        level = np.log2(np.maximum(atlas.source_w[kind] / size[0], 1.0)).astype(np.int64)
+        np.minimum(level, atlas.max_level[kind], out=level)
+        level = kind * atlas.depth + level
+        level_size = atlas.size[:, level]  # (2, I) width, height of the sampled bitmap
+        # every covered column then every covered row, with its source column / source row;
+        # the scale is separable, so a pixel's source is its source row start + source column
+        of, value = _spans(first.ravel(), count.ravel())
+        sampled = ((value + 0.5 - origin.ravel()[of]) * (level_size / size).ravel()[of])
+        sampled = sampled.astype(np.int64)
+        np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
+        n_instances, n_columns = len(kind), int(count[0].sum())
+        row_of = of[n_columns:] - n_instances
+        by_row = np.stack((value[n_columns:] * self.width,
+                           atlas.base[level][row_of] + sampled[n_columns:] * level_size[0][row_of]))
+        by_col = np.stack((value[:n_columns], sampled[:n_columns]))
+        # pixels: each covered row of an instance times that instance's covered columns
+        per_row = count[0][row_of]
+        pixel_row = np.repeat(np.arange(len(row_of)), per_row)
+        first_col = np.cumsum(count[0]) - count[0]
+        pixel_col = np.arange(len(pixel_row)) - np.repeat(
+            np.cumsum(per_row) - per_row - first_col[row_of], per_row)
+        pixel, source = by_row[:, pixel_row] + by_col[:, pixel_col]
+        return count[0] * count[1], pixel, source
+
+    def _sprites(self, instances, player_pixels, out):
+        """Draw sprites, cars and the player: where several cover a pixel, the one the game
+        paints last (its priority is highest) wins. Alpha is binary, so this is exactly
+        painting back to front."""
+        flat = out.reshape(-1)
+        priority, player_pixel, player_source = player_pixels
+        if instances is None:
+            flat[player_pixel] = self.atlas.colour[player_source]
+            return
+        kind, origin, size, clip, order = instances
+        keep = np.argsort(order, kind="stable")  # drawing order
+        count, pixel, source = self._sample(kind[keep], origin[:, keep], size[:, keep],
+                                            clip[keep], self.height)
+        # the player goes between the instances drawn before and after it
+        first_after = count[:np.searchsorted(order[keep], priority)].sum()
+        pixel = np.concatenate([pixel[:first_after], player_pixel, pixel[first_after:]])
+        source = np.concatenate([source[:first_after], player_source, source[first_after:]])
+        entry = np.where(self.atlas.opaque[source], np.arange(len(source)), -1)
         winner = np.full(self.height * self.width, -1, dtype=np.int64)
-        np.maximum.at(winner, pixel, np.arange(len(opaque)))
-        won = winner[winner >= 0]
-        out.reshape(-1, 3)[pixel[won]] = atlas.rgb[source[opaque[won]]]
+        np.maximum.at(winner, pixel, entry)
+        painted = np.flatnonzero(winner >= 0)
+        flat[painted] = self.atlas.colour[source[winner[painted]]]
 
     def _hud(self, player, out):
         image = Image.fromarray(out)
         draw = ImageDraw.Draw(image)
-        mph = 5 * int(js_round(player.speed / 500))
+        mph = 5 * math.floor(player.speed / 500 + 0.5)
         progress = 100 * player.position / self.track.length
         text = (f"{mph:3d} mph   lap {player.lap + 1}   {progress:4.1f}%   "
                 f"time {format_lap_time(player.lap_time)}")
-        left, top, right, bottom = draw.textbbox((4, 3), text, font=self.font)
+        bottom = draw.textbbox((4, 3), text, font=self.font)[3]
         draw.rectangle((0, 0, self.width, bottom + 3), fill=(0, 0, 0))
         draw.text((4, 3), text, font=self.font, fill=(255, 255, 255))
         out[:] = np.asarray(image)
 
     def render(self, player, traffic=None):
         """The (height, width, 3) uint8 frame. Reuses one buffer: copy it to keep it."""
-        proj = project(self.track, player.position, player.x, self.width, self.height)
-        drawn, clip, row_owner = visible_segments(proj, self.height)
-        out = self.frame
-        self._background(player, proj.player_y, out)
-        self._road(proj, row_owner, out)
-        self._sprites(self._instances(proj, clip, player, traffic), out)
+        proj = project(self.road, player.position, player.x, self.width, self.height)
+        drawn, drawn_maxy, row_owner = visible_segments(proj, self.height)
+        pixels = self.frame_pixels
+        background_rows = np.flatnonzero(row_owner < 0)
+        if len(background_rows):
+            self._background(player, proj.player_y, background_rows[-1] + 1, pixels)
+        self._road(proj, row_owner, pixels)
+        self._sprites(self._instances(proj, drawn, drawn_maxy, traffic),
+                      self._player_pixels(proj, player), pixels)
+        for channel in range(3):
+            self.frame[..., channel] = self.frame_bytes[..., channel]
         if self.human:
-            self._hud(player, out)
-        return out
+            self._hud(player, self.frame)
+        return self.frame
