@@ -22,8 +22,6 @@ Deviations from JavaScript Racer:
   offsets are still updated car by car in creation order, as in the game.
 - The AI's overlap test is written |x1 - x2| <= (w1 + w2) * 1.2 / 2, the game's interval
   test rearranged (equal except for rounding exactly at the boundary).
-- Only the cars of the player's segment are tested for collisions, as in the game, but a car
-  is found there from its z after the move, not from the game's per-segment lists.
 - Collisions with roadside sprites are reported (the cs231n fork only flagged car collisions).
 - The player's lateral clamp is v4's +-3 on every track (v1-v3 clamp at +-2), and the
   background rotates by v4's rule (curve x distance moved) on every track (v2 used speedPercent).
