@@ -40,7 +40,7 @@ from sim.track import (ACCEL, BREAKING, CARS, CENTRIFUGAL, DECEL, DRAW_DISTANCE,
 AI_LOOKAHEAD = 20  # the car AI looks at segments 1..19 ahead
 AI_BEHIND = 20     # cars this many segments behind the player still steer (see Deviations)
 PLAYER_X_LIMIT = 3
-PLAN_STEPS = 12    # updates between rebuilds of the traffic plan (see _TrafficPlan)
+PLAN_STEPS = 24    # updates between rebuilds of the traffic plan (measured best of 8..48)
 
 
 @dataclass
@@ -78,8 +78,8 @@ class Traffic:
 
 
 def _cyclic_within(delta, lo, hi, n):
-    """Whether the signed segment difference delta (mod n) can be read as one in [lo, hi]."""
-    return (delta - lo) % n <= hi - lo if hi - lo < n - 1 else np.ones_like(delta, dtype=bool)
+    """Whether the segment difference delta (mod n) can be read as one in [lo, hi] (arrays)."""
+    return ((delta - lo) % n <= hi - lo) | (hi - lo >= n - 1)
 
 
 class _TrafficPlan:
@@ -123,13 +123,20 @@ class _TrafficPlan:
         speed = traffic.speed[pool]
         window = _cyclic_within(ahead, -AI_BEHIND - player_margin,
                                 DRAW_DISTANCE + AI_LOOKAHEAD - 1 + player_margin, n)
-        meets_player = _cyclic_within(-ahead, 1 - player_margin, AI_LOOKAHEAD - 1 + player_margin, n)
         close = _cyclic_within(ahead, -1 - player_margin, 1 + player_margin, n)
+        # Per step the player's z changes by at most one segment either way and a car's by
+        # c = speed * dt (in segments), so the player, now r segments ahead of a car, can be
+        # 1..19 ahead of it within `steps` updates only if -1 - steps(1 - c) <= r <= 21 + steps(1 + c)
+        # (the extra 1 covers rounding z down to segments).
+        c = speed * (dt / SEGMENT_LENGTH)
+        meets_player = _cyclic_within(-ahead, -1 - steps * (1 - c),
+                                      AI_LOOKAHEAD + 1 + steps * (1 + c), n)
         candidates = np.flatnonzero(window)
-        # blocks[k, j]: pool car j may come within 1..19 segments ahead of candidate k, slower
-        blocks = (_cyclic_within(seg[None, :] - seg[candidates, None], 1 - car_margin,
-                                 AI_LOOKAHEAD - 1 + car_margin, n)
-                  & (speed[None, :] < speed[candidates, None]))
+        # blocks[k, j]: pool car j is slower than candidate k and can come within 1..19 segments
+        # ahead of it: k closes a gap g by (c_k - c_j) per update, so g <= 21 + steps (c_k - c_j)
+        closing = c[candidates, None] - c[None, :]
+        blocks = (closing > 0) & ((seg[None, :] - seg[candidates, None]) % n
+                                  <= AI_LOOKAHEAD + 1 + steps * closing)
         steering = (blocks.any(axis=1) | meets_player[candidates]
                     | (np.abs(traffic.offset[pool[candidates]]) > 0.9))
         involved = close.copy()
