@@ -226,11 +226,12 @@ class RacerEnv(gym.Env):
     def _frame(self, keys):
         """Three physics updates; the first collision among them, if any."""
         collision = None
+        player, half_lap = self.player, self.track.length / 2
         for _ in range(PHYSICS_PER_FRAME):
-            previous = self.player.position
-            hit = physics.step(self.track, self.player, self.traffic, keys)
+            previous = player.position
+            hit = physics.step(self.track, player, self.traffic, keys)
             collision = collision or hit
-            if self.player.position < previous - self.track.length / 2:
+            if player.position < previous - half_lap:  # crossed the start line
                 self._wraps += 1
         return collision
 

@@ -269,7 +269,9 @@ def step(track, player, traffic, keys, dt=STEP):
     if traffic is not None and traffic.z.size:
         cars_here = update_cars(track, traffic, segment, x, speed, dt)
 
-    position = increase(position, dt * speed, length)
+    position += dt * speed  # = increase(position, dt * speed, length): 0 <= dt * speed <= 200
+    if position >= length:
+        position -= length
     player.distance += dt * speed
     if left:
         x -= dx
@@ -305,8 +307,14 @@ def step(track, player, traffic, keys, dt=STEP):
             collision = "car"
             break
 
-    x = min(max(x, -PLAYER_X_LIMIT), PLAYER_X_LIMIT)
-    speed = min(max(speed, 0.0), MAX_SPEED)
+    if x < -PLAYER_X_LIMIT:
+        x = -PLAYER_X_LIMIT
+    elif x > PLAYER_X_LIMIT:
+        x = PLAYER_X_LIMIT
+    if speed < 0:
+        speed = 0.0
+    elif speed > MAX_SPEED:
+        speed = MAX_SPEED
 
     turned = curve * (position - start_position) / SEGMENT_LENGTH
     if turned:  # the background turns only on curves

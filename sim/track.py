@@ -128,17 +128,16 @@ class Track:
     sections: list            # (first_segment, num_segments, curve) of every curve section
     curve_list: list = field(init=False, repr=False, compare=False)  # plain floats: numpy
     # scalar indexing would dominate the scalar physics loop
+    length: int = field(init=False, repr=False, compare=False)  # N * SEGMENT_LENGTH, read
+    # every physics update, so stored rather than computed
 
     def __post_init__(self):
         self.curve_list = self.curve.tolist()
+        self.length = len(self.curve) * SEGMENT_LENGTH
 
     @property
     def n_segments(self):
         return len(self.curve)
-
-    @property
-    def length(self):
-        return len(self.curve) * SEGMENT_LENGTH
 
 
 # --- easing (spec A3) ---
