@@ -13,6 +13,15 @@ Here one frame is a handful of array operations instead:
    so this equals back-to-front painting.
 Screen rows/columns are covered when their pixel centre (i + 0.5) lies inside a shape, as on a
 canvas. The renderer draws straight at the requested size, 84x84 included.
+
+Deviations from the game, on purpose:
+- Sprite heights scale with the screen height (H * 2/3) where the game uses W/2: identical on
+  4:3 screens, and on other shapes (84x84) the frame stays a squashed 480x360 frame, as the
+  paper's agent saw it, instead of flattening every sprite against the road.
+- Sprite alpha is binary and sprites are sampled nearest-neighbour from mip levels (the canvas
+  filters); the player's top row is rounded to a whole pixel (its sprite is cached per pose).
+- The player bounce comes from PlayerState.bounce (the env draws it), so frames are
+  deterministic.
 """
 import functools
 import math
@@ -343,10 +352,11 @@ class Renderer:
         self.layers = [(*background_layer(name, width, height), speed) for name, speed in
                        (("sky", SKY_SPEED), ("hills", HILL_SPEED), ("trees", TREE_SPEED))]
         self.atlas = sprite_atlas()
-        # sprite pixels per unit of projected scale (spec A8 Render.sprite: uses W/2, not H)
-        self.world_to_screen = width / 2 * SPRITE_SCALE * ROAD_WIDTH
-        self.kind_w = self.atlas.source_w * self.world_to_screen
-        self.kind_h = self.atlas.source_h * self.world_to_screen
+        # sprite pixels per unit of projected scale. The game uses W/2 for both sizes; heights
+        # here use H * 2/3 instead, which is the same on 4:3 screens (480x360 ...) and keeps
+        # an 84x84 frame equal to a 480x360 one squashed (the paper's input), sprites included.
+        self.kind_w = self.atlas.source_w * (width / 2 * SPRITE_SCALE * ROAD_WIDTH)
+        self.kind_h = self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE * ROAD_WIDTH)
         self._prepare_roadside(track)
         self.frame_pixels = np.empty((height, width), dtype=np.uint32)
         self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(height, width, 4)
