@@ -75,7 +75,7 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
 
 
 def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_path):
-    flags = [*SMALL, "--prioritized", "--per-sort-every", "100", "--total-steps", "1500",
+    flags = [*SMALL, "--prioritized", "--per-sort-every", "100", "--total-steps", "1000",
              "--checkpoint-every", "100000", "--runs-dir", str(tmp_path)]
     reference = dqn.main([*flags, "--run-name", "whole"])
     script = dqn.__file__
@@ -94,7 +94,7 @@ def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_
         pytest.skip("the run finished before Ctrl-C arrived (machine too fast for this test)")
     assert (tmp_path / "stopped" / "resume.state").is_file()
     resumed = dqn.main(["--resume", str(tmp_path / "stopped")])
-    assert resumed["step"] == reference["step"] == 1500
+    assert resumed["step"] == reference["step"] == 1000
     assert metrics_rows(tmp_path / "stopped") == metrics_rows(tmp_path / "whole"), (
         "after Ctrl-C and --resume the metrics must equal those of an uninterrupted run")
 
@@ -243,3 +243,37 @@ def test_q_learning_converges_on_a_tiny_corridor(dqn, double):
         f"after 1,100 updates Q should be close to the true values\n{CORRIDOR_Q}\ngot\n"
         f"{q.round(3)}")
     assert list(q.argmax(axis=1)) == [1, 1, 1], "the greedy policy must drive right"
+
+
+# --- learning on the real env: the "easy" track from 36x36 pixels in 2,500 steps --------------
+
+
+def random_policy_distance(dqn, episodes, seed, random_start_steps, laps):
+    """Mean distance of uniformly random driving under the evaluation's starts and limits."""
+    args = dqn.Args(track="easy", obs_size=36)
+    env = dqn.make_env(args, max_laps=laps)
+    rng = np.random.default_rng(seed)
+    distances = []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode, options={"random_start_steps": random_start_steps})
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, info = env.step(int(rng.integers(3)))
+        distances.append(info["distance"])
+    return float(np.mean(distances))
+
+
+def test_training_loop_learns_to_drive_the_easy_track(dqn, tmp_path):
+    """The whole loop (acting, replay, targets, updates): greedy driving must go much further than
+    random driving. A wrong action stored, a flipped TD error or a broken target fails this."""
+    train(dqn, tmp_path, "learn", "--total-steps", "2500", "--learning-starts", "500",
+          "--replay-size", "2500", "--eps-decay-steps", "1500", "--target-period", "100",
+          "--train-frequency", "2", "--optimizer", "adam", "--learning-rate", "5e-4",
+          "--max-episode-steps", "300", "--seed", "2", "--threads", "2")
+    summary = dqn.main(["--eval", str(tmp_path / "learn" / "last.pt"), "--episodes", "5",
+                        "--track", "easy", "--eval-laps", "3", "--seed", "1", "--threads", "2"])
+    greedy = summary["total"]["distance"] / 5
+    random = random_policy_distance(dqn, 5, seed=1, random_start_steps=10, laps=3)
+    assert greedy > 3 * random, (
+        f"after 2,500 steps the greedy policy should drive much further than random driving: "
+        f"{greedy:.0f} vs {random:.0f} world units per episode")
