@@ -11,6 +11,7 @@ setup(
         Pybind11Extension(
             "replay_ext._rank_heap",
             sources=["replay_ext/bindings.cpp"],
+            depends=["replay_ext/rank_heap.hpp"],
             include_dirs=["replay_ext"],
             cxx_std=17,
             extra_compile_args=extra_compile_args,
