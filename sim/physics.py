@@ -214,24 +214,26 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     zs, offsets, speeds, widths = plan.zs, plan.offsets, plan.speeds, plan.widths
     segs = [int(z // SEGMENT_LENGTH) for z in zs]
     moved = []
+    lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
+    window_end, behind_from = DRAW_DISTANCE + AI_LOOKAHEAD, n - AI_BEHIND
     for k, blockers in plan.steering:  # creation order: later cars see earlier cars' new offsets
         segment = segs[k]
         ahead = (segment - player_segment) % n
-        if not (ahead < DRAW_DISTANCE + AI_LOOKAHEAD or ahead >= n - AI_BEHIND):
+        if window_end <= ahead < behind_from:
             continue
         speed, offset, width = speeds[k], offsets[k], widths[k]
         # the nearest obstacle 1..19 segments ahead; the player before the cars of its segment
         nearest = (player_segment - segment) % n
-        if (0 < nearest < AI_LOOKAHEAD and speed > player_speed
+        if (0 < nearest < lookahead and speed > player_speed
                 and abs(player_x - offset) <= (PLAYER_W + width) * 0.6):
             obstacle_x, obstacle_speed = player_x, player_speed
         else:
-            nearest = AI_LOOKAHEAD
+            nearest = lookahead
         for j in blockers:  # all slower than this car
             i = (segs[j] - segment) % n
             if 0 < i < nearest and abs(offset - offsets[j]) <= (width + widths[j]) * 0.6:
                 nearest, obstacle_x, obstacle_speed = i, offsets[j], speeds[j]
-        if nearest < AI_LOOKAHEAD:
+        if nearest < lookahead:
             offsets[k] = offset + (steer_direction(offset, obstacle_x) / nearest
                                    * (speed - obstacle_speed) / MAX_SPEED)
         elif offset < -0.9:
