@@ -8,7 +8,12 @@ Deviations from JavaScript Racer / the cs231n-project environment:
   with the default x_bound 0.8 a sprite can only be hit beyond |x| > 1, after going off road).
 - Episodes can be truncated (max_steps, max_laps); the original ran until a crash.
 - Reset rebuilds sprites and cars from the env's np_random instead of reloading the page; the
-  road geometry is built once per env.
+  road geometry is built once per env. Like the page's first post, reset plays 5 frames with
+  the throttle held before the first observation; the agent's first action then covers the
+  usual 4 frames (the page's first post covered those 5 frames with no choice of action).
+- A terminal check after every frame uses x_bound (0.8, the fork's value) and also a
+  roadside-sprite hit; a stopped car is penalised, never terminal, as in the fork.
+- "random" tracks with track_seed=None use seed 0, so every env gets the same layout.
 """
 import bisect
 
