@@ -148,8 +148,8 @@ class _TrafficPlan:
         self.steering = [(position[k], [position[j] for j in np.flatnonzero(row).tolist()])
                          for k, row in zip(candidates[steering].tolist(), blocks[steering])]
         self.close = [position[k] for k in np.flatnonzero(close).tolist()]
-        # the involved cars' state as Python floats, kept in step with the arrays
-        self.zs = traffic.z[self.index].tolist()
+        # the involved cars' constants and offsets as Python floats (offsets kept in step
+        # with the array: only update_cars changes them)
         self.offsets = traffic.offset[self.index].tolist()
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
@@ -211,7 +211,8 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     plan.steps_left -= 1
     n = track.n_segments
     length = track.length
-    zs, offsets, speeds, widths = plan.zs, plan.offsets, plan.speeds, plan.widths
+    offsets, speeds, widths = plan.offsets, plan.speeds, plan.widths
+    zs = traffic.z[plan.index].tolist()
     segs = [int(z // SEGMENT_LENGTH) for z in zs]
     moved = []
     lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
@@ -248,11 +249,14 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     traffic.z += plan.dz
     if plan.may_wrap:
         np.subtract(traffic.z, length, out=traffic.z, where=traffic.z >= length)
-    for k, dz in enumerate(plan.dz_list):  # the same float operations as the numpy update
-        z = zs[k] + dz
-        zs[k] = z - length if z >= length else z
-    return [(zs[k], offsets[k], speeds[k], widths[k]) for k in plan.close
-            if int(zs[k] // SEGMENT_LENGTH) == player_segment]
+    cars_here = []
+    for k in plan.close:
+        z = zs[k] + plan.dz_list[k]  # the same float operations as the numpy update
+        if z >= length:
+            z -= length
+        if int(z // SEGMENT_LENGTH) == player_segment:
+            cars_here.append((z, offsets[k], speeds[k], widths[k]))
+    return cars_here
 
 
 def step(track, player, traffic, keys, dt=STEP):
