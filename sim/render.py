@@ -355,8 +355,9 @@ class Renderer:
         # sprite pixels per unit of projected scale. The game uses W/2 for both sizes; heights
         # here use H * 2/3 instead, which is the same on 4:3 screens (480x360 ...) and keeps
         # an 84x84 frame equal to a 480x360 one squashed (the paper's input), sprites included.
-        self.kind_w = self.atlas.source_w * (width / 2 * SPRITE_SCALE * ROAD_WIDTH)
-        self.kind_h = self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE * ROAD_WIDTH)
+        self.kind_size = np.stack((self.atlas.source_w * (width / 2 * SPRITE_SCALE * ROAD_WIDTH),
+                                   self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE
+                                                          * ROAD_WIDTH)))
         self._prepare_roadside(track)
         self.frame_pixels = np.empty((height, width), dtype=np.uint32)
         self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(height, width, 4)
@@ -378,7 +379,7 @@ class Renderer:
         kind = again(track.sprite_kind.astype(np.int64))
         offset = again(track.sprite_offset)
         self.sprite_kind = kind
-        self.sprite_w, self.sprite_h = self.kind_w[kind], self.kind_h[kind]
+        self.sprite_size = self.kind_size[:, kind]  # (2, M) width, height per unit scale
         self.sprite_shift = offset * ROAD_WIDTH * self.width / 2  # screen x per unit scale
         self.sprite_align = np.where(offset < 0, -1.0, 0.0)  # extends left of X when offset < 0
         rank = np.arange(m) - track.sprite_start[segment]
@@ -407,39 +408,51 @@ class Renderer:
         out[rows] = np.repeat(colours.ravel(), runs.ravel()).reshape(len(rows), self.width)
 
     def _instances(self, proj, drawn, drawn_maxy, traffic):
-        """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, origin (2, I)
-        left x and top y, size (2, I) width and height, clip row, draw priority (higher = drawn
+        """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, geometry
+        (5, I) rows left x, top y, width, height, clip row, and draw priority (higher = drawn
         later = nearer); None if there are none.
         n = 0 never gets its sprites or cars drawn (spec A12.5)."""
-        parts = []
         rows = slice(self.sprite_start[proj.base + 1], self.sprite_start[proj.base + DRAW_DISTANCE])
-        if rows.start < rows.stop:
-            n = self.sprite_segment[rows] - proj.base
-            scale = proj.scale[0, n]
-            w, h = self.sprite_w[rows] * scale, self.sprite_h[rows] * scale
-            x = proj.x[0, n] + scale * self.sprite_shift[rows] + w * self.sprite_align[rows]
-            parts.append((n, self.sprite_kind[rows], x, proj.y[0, n] - h, w, h,
-                          self.sprite_order[rows]))
+        n_sprites = rows.stop - rows.start
+        cars = None
         if traffic is not None and len(traffic.z):
             n = (traffic.z // SEGMENT_LENGTH).astype(np.int64) - proj.base
             n %= self.road.n_segments
-            near = np.flatnonzero((n >= 1) & (n < DRAW_DISTANCE))
-            if len(near):
-                n = n[near]
-                percent = (traffic.z[near] % SEGMENT_LENGTH) / SEGMENT_LENGTH
-                kind = traffic.kind[near].astype(np.int64)
-                lerp = lambda a: a[0, n] + (a[1, n] - a[0, n]) * percent
-                scale = lerp(proj.scale)
-                w, h = self.kind_w[kind] * scale, self.kind_h[kind] * scale
-                x = lerp(proj.x) + scale * traffic.offset[near] * (ROAD_WIDTH * self.width / 2)
-                parts.append((n, kind, x - w / 2, lerp(proj.y) - h, w, h, CAR_SLOT + near))
-        if not parts:
+            cars = np.flatnonzero((n >= 1) & (n < DRAW_DISTANCE))
+            car_n = n[cars]
+        total = n_sprites + (len(cars) if cars is not None else 0)
+        if not total:
             return None
-        n, kind, x, y, w, h, slot = (parts[0] if len(parts) == 1 else
-                                     [np.concatenate(column) for column in zip(*parts)])
-        clip = segment_clip(drawn, drawn_maxy, self.height, n)
-        return (kind, np.stack((x, y)), np.stack((w, h)), clip,
-                (DRAW_DISTANCE - n) * SEGMENT_SLOTS + slot)
+        geometry = np.empty((5, total))
+        kind = np.empty(total, dtype=np.int64)
+        n = np.empty(total, dtype=np.int64)
+        order = np.empty(total, dtype=np.int64)
+        x, y, size = geometry[0], geometry[1], geometry[2:4]
+        if n_sprites:
+            part = slice(0, n_sprites)
+            n[part] = sprite_n = self.sprite_segment[rows] - proj.base
+            scale = proj.scale[0, sprite_n]
+            np.multiply(self.sprite_size[:, rows], scale, out=size[:, part])
+            np.add(proj.x[0, sprite_n], scale * self.sprite_shift[rows], out=x[part])
+            x[part] += size[0, part] * self.sprite_align[rows]
+            np.subtract(proj.y[0, sprite_n], size[1, part], out=y[part])
+            kind[part] = self.sprite_kind[rows]
+            order[part] = self.sprite_order[rows]
+        if n_sprites < total:
+            part = slice(n_sprites, total)
+            n[part] = car_n
+            percent = (traffic.z[cars] % SEGMENT_LENGTH) / SEGMENT_LENGTH
+            kind[part] = car_kind = traffic.kind[cars]
+            ends = proj.scale[:, car_n], proj.x[:, car_n], proj.y[:, car_n]
+            scale, car_x, car_y = (a[0] + (a[1] - a[0]) * percent for a in ends)
+            np.multiply(self.kind_size[:, car_kind], scale, out=size[:, part])
+            car_x += scale * traffic.offset[cars] * (ROAD_WIDTH * self.width / 2)
+            np.subtract(car_x, size[0, part] / 2, out=x[part])
+            np.subtract(car_y, size[1, part], out=y[part])
+            order[part] = CAR_SLOT + cars
+        geometry[4] = segment_clip(drawn, drawn_maxy, self.height, n)
+        order += (DRAW_DISTANCE - n) * SEGMENT_SLOTS
+        return kind, geometry, order
 
     def _player_pose(self, proj, player):
         steer = player.steer * player.speed
@@ -459,7 +472,7 @@ class Renderer:
         bottom = self.height / 2 - PLAYER_SCALE * camera_y * self.height / 2
         bottom += player.bounce * self.resolution
         if kind not in self.player_cache:
-            w, h = self.kind_w[kind] * PLAYER_SCALE, self.kind_h[kind] * PLAYER_SCALE
+            w, h = self.kind_size[:, kind] * PLAYER_SCALE
             rows = math.ceil(h - 0.5)
             _, pixel, source = self._sample(np.array([kind]), np.array([[(self.width - w) / 2],
                                                                         [0.0]]),
@@ -524,19 +537,24 @@ class Renderer:
         if instances is None:
             flat[player_pixel] = self.atlas.colour[player_source]
             return
-        kind, origin, size, clip, order = instances
+        kind, geometry, order = instances
         keep = np.argsort(order, kind="stable")  # drawing order
-        count, pixel, source = self._sample(kind[keep], origin[:, keep], size[:, keep],
-                                            clip[keep], self.height)
+        geometry = geometry[:, keep]
+        count, pixel, source = self._sample(kind[keep], geometry[:2], geometry[2:4], geometry[4],
+                                            self.height)
         # the player goes between the instances drawn before and after it
         first_after = count[:np.searchsorted(order[keep], priority)].sum()
-        pixel = np.concatenate([pixel[:first_after], player_pixel, pixel[first_after:]])
-        source = np.concatenate([source[:first_after], player_source, source[first_after:]])
-        entry = np.where(self.atlas.opaque[source], np.arange(len(source)), -1)
+        player_last = first_after == len(pixel)  # the usual case: nothing nearer covers a pixel
+        if not player_last:
+            pixel = np.concatenate([pixel[:first_after], player_pixel, pixel[first_after:]])
+            source = np.concatenate([source[:first_after], player_source, source[first_after:]])
+        opaque = np.flatnonzero(self.atlas.opaque[source])
         winner = np.full(self.height * self.width, -1, dtype=np.int64)
-        np.maximum.at(winner, pixel, entry)
+        np.maximum.at(winner, pixel[opaque], opaque)
         painted = np.flatnonzero(winner >= 0)
         flat[painted] = self.atlas.colour[source[winner[painted]]]
+        if player_last:
+            flat[player_pixel] = self.atlas.colour[player_source]
 
     def _hud(self, player, out):
         image = Image.fromarray(out)
