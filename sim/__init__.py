@@ -20,10 +20,11 @@ Each module lists its deliberate deviations from JavaScript Racer in its docstri
 import gymnasium
 
 from sim.env import RacerEnv
+from sim.track import TOTAL_CARS
 
 __all__ = ["RacerEnv"]
 
 gymnasium.register("Racer-v0", entry_point="sim.env:RacerEnv",
                    kwargs={"track": "v2", "traffic": 0, "sprites": False})
 gymnasium.register("RacerTraffic-v0", entry_point="sim.env:RacerEnv",
-                   kwargs={"track": "v4", "traffic": 200, "sprites": True})
+                   kwargs={"track": "v4", "traffic": TOTAL_CARS, "sprites": True})
