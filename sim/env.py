@@ -238,6 +238,8 @@ class RacerEnv(gym.Env):
             collision = collision or hit
             if player.position < previous - half_lap:  # crossed the start line
                 self._wraps += 1
+            elif player.position > previous + half_lap:  # a collision put it back across
+                self._wraps -= 1
         return collision
 
     def _play(self, keys, render=True):
