@@ -239,11 +239,11 @@ def road_rows(proj, row_owner):
     """Per road row: (rows, n, centre, half_width) interpolated at the row's pixel centre."""
     rows = np.flatnonzero(row_owner >= 0)
     n = row_owner[rows]
-    top, bottom = proj.y[1, n], proj.y[0, n]
+    top, bottom = proj.y[1].take(n), proj.y[0].take(n)
     t = (bottom - (rows + 0.5)) / (bottom - top)  # 0 at the near edge, 1 at the far edge
-    x1, w1 = proj.x[0, n], proj.w[0, n]
-    centre = x1 + (proj.x[1, n] - x1) * t
-    half_width = w1 + (proj.w[1, n] - w1) * t
+    x1, w1 = proj.x[0].take(n), proj.w[0].take(n)
+    centre = x1 + (proj.x[1].take(n) - x1) * t
+    half_width = w1 + (proj.w[1].take(n) - w1) * t
     return rows, n, centre, half_width
 
 
@@ -431,11 +431,11 @@ class Renderer:
         if n_sprites:
             part = slice(0, n_sprites)
             n[part] = sprite_n = self.sprite_segment[rows] - proj.base
-            scale = proj.scale[0, sprite_n]
+            scale = proj.scale[0].take(sprite_n)
             np.multiply(self.sprite_size[:, rows], scale, out=size[:, part])
-            np.add(proj.x[0, sprite_n], scale * self.sprite_shift[rows], out=x[part])
+            np.add(proj.x[0].take(sprite_n), scale * self.sprite_shift[rows], out=x[part])
             x[part] += size[0, part] * self.sprite_align[rows]
-            np.subtract(proj.y[0, sprite_n], size[1, part], out=y[part])
+            np.subtract(proj.y[0].take(sprite_n), size[1, part], out=y[part])
             kind[part] = self.sprite_kind[rows]
             order[part] = self.sprite_order[rows]
         if n_sprites < total:
@@ -443,9 +443,9 @@ class Renderer:
             n[part] = car_n
             percent = (traffic.z[cars] % SEGMENT_LENGTH) / SEGMENT_LENGTH
             kind[part] = car_kind = traffic.kind[cars]
-            ends = proj.scale[:, car_n], proj.x[:, car_n], proj.y[:, car_n]
+            ends = (a.take(car_n, axis=1) for a in (proj.scale, proj.x, proj.y))
             scale, car_x, car_y = (a[0] + (a[1] - a[0]) * percent for a in ends)
-            np.multiply(self.kind_size[:, car_kind], scale, out=size[:, part])
+            np.multiply(self.kind_size.take(car_kind, axis=1), scale, out=size[:, part])
             car_x += scale * traffic.offset[cars] * (ROAD_WIDTH * self.width / 2)
             np.subtract(car_x, size[0, part] / 2, out=x[part])
             np.subtract(car_y, size[1, part], out=y[part])
@@ -507,7 +507,7 @@ class Renderer:
         level = np.log2(np.maximum(atlas.source_w[kind] / size[0], 1.0)).astype(np.int64)
         np.minimum(level, atlas.max_level[kind], out=level)
         level = kind * atlas.depth + level
-        level_size = atlas.size[:, level]  # (2, I) width, height of the sampled bitmap
+        level_size = atlas.size.take(level, axis=1)  # (2, I) width, height of the sampled bitmap
         # every covered column then every covered row, with its source column / source row;
         # the scale is separable, so a pixel's source is its source row start + source column
         of, value = _spans(first.ravel(), count.ravel())
@@ -516,16 +516,16 @@ class Renderer:
         np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
         n_instances, n_columns = len(kind), int(count[0].sum())
         row_of = of[n_columns:] - n_instances
-        by_row = np.stack((value[n_columns:] * self.width,
-                           atlas.base[level][row_of] + sampled[n_columns:] * level_size[0][row_of]))
-        by_col = np.stack((value[:n_columns], sampled[:n_columns]))
+        row_pixel = value[n_columns:] * self.width
+        row_source = atlas.base[level].take(row_of) + sampled[n_columns:] * level_size[0].take(row_of)
         # pixels: each covered row of an instance times that instance's covered columns
-        per_row = count[0][row_of]
+        per_row = count[0].take(row_of)
         pixel_row = np.repeat(np.arange(len(row_of)), per_row)
         first_col = np.cumsum(count[0]) - count[0]
         pixel_col = np.arange(len(pixel_row)) - np.repeat(
-            np.cumsum(per_row) - per_row - first_col[row_of], per_row)
-        pixel, source = by_row[:, pixel_row] + by_col[:, pixel_col]
+            np.cumsum(per_row) - per_row - first_col.take(row_of), per_row)
+        pixel = row_pixel.take(pixel_row) + value.take(pixel_col)  # columns come first in value
+        source = row_source.take(pixel_row) + sampled.take(pixel_col)
         return count[0] * count[1], pixel, source
 
     def _sprites(self, instances, player_pixels, out):
@@ -539,7 +539,7 @@ class Renderer:
             return
         kind, geometry, order = instances
         keep = np.argsort(order, kind="stable")  # drawing order
-        geometry = geometry[:, keep]
+        geometry = geometry.take(keep, axis=1)
         count, pixel, source = self._sample(kind[keep], geometry[:2], geometry[2:4], geometry[4],
                                             self.height)
         # the player goes between the instances drawn before and after it
