@@ -112,13 +112,14 @@ class _TrafficPlan:
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
         # (few whole-array operations: they dominate the cost of a plan)
-        seg = traffic.z // SEGMENT_LENGTH
+        z = traffic.z
         lo = -AI_BEHIND - player_margin - car_margin
         hi = DRAW_DISTANCE + 2 * AI_LOOKAHEAD + player_margin + car_margin
-        pool = (np.flatnonzero((seg - (player_segment + lo)) % n <= hi - lo) if hi - lo < n - 1
-                else np.arange(len(seg)))
-        self.may_wrap = bool(seg.max() >= self.wrap_from)
-        seg = seg[pool].astype(np.int64)
+        pool = (np.flatnonzero((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
+                               < (hi - lo + 1) * SEGMENT_LENGTH) if hi - lo < n - 1
+                else np.arange(len(z)))
+        self.may_wrap = bool(z.max() >= self.wrap_from * SEGMENT_LENGTH)
+        seg = (z[pool] // SEGMENT_LENGTH).astype(np.int64)
         ahead = (seg - player_segment) % n
         speed = traffic.speed[pool]
         window = _cyclic_within(ahead, -AI_BEHIND - player_margin,
@@ -145,8 +146,9 @@ class _TrafficPlan:
         members = np.flatnonzero(involved)  # positions in pool, ascending = creation order
         position = dict(zip(members.tolist(), range(len(members))))
         self.index = pool[members]
-        self.steering = [(position[k], [position[j] for j in np.flatnonzero(row).tolist()])
-                         for k, row in zip(candidates[steering].tolist(), blocks[steering])]
+        self.steering = [(position[k], []) for k in candidates[steering].tolist()]
+        for row, j in zip(*(a.tolist() for a in np.nonzero(blocks[steering]))):
+            self.steering[row][1].append(position[j])  # row-major: creation order per car
         self.close = [position[k] for k in np.flatnonzero(close).tolist()]
         # the involved cars' constants and offsets as Python floats (offsets kept in step
         # with the array: only update_cars changes them)
