@@ -652,26 +652,49 @@ class Run:
         self.best_score = -float("inf")
         self.metrics_rows = 0
         self.info = {}
+        # How the current episode began and what was done in it: enough to replay the env to
+        # exactly where it is (same seed + same actions -> same states).
+        self.episode_seed, self.episode_rng_state, self.episode_actions = None, None, []
 
     def start_episode(self, seed=None):
+        """Reset the env (seeded for the first episode, then from its own np_random)."""
+        self.episode_seed, self.episode_actions = seed, []
+        self.episode_rng_state = copy.deepcopy(self.env.unwrapped.np_random.bit_generator.state)
         obs, self.info = self.env.reset(seed=seed)
         self.stack.reset(obs)
         self.replay.add(obs, 0, 0.0, False, episode_start=True)
         self.episode_reward = 0.0
         self.episode_losses, self.episode_qs = [], []
 
+    def replay_episode(self):
+        """Bring a fresh env back to the saved moment: restore np_random as it was when the
+        episode began, reset, and repeat the episode's actions."""
+        if self.episode_seed is None:
+            self.env.unwrapped.np_random.bit_generator.state = self.episode_rng_state
+        obs, self.info = self.env.reset(seed=self.episode_seed)
+        self.stack.reset(obs)
+        for action in self.episode_actions:
+            obs, _, _, _, self.info = self.env.step(action)
+            self.stack.push(obs)
+        newest = (self.replay.num_added - 1) % self.replay.capacity
+        if not np.array_equal(obs, self.replay.frames[newest]):
+            raise RuntimeError("--resume: the env did not reproduce the saved episode (is it "
+                               "deterministic for a seed and a sequence of actions?)")
+
 
 def save_resume_state(path, run):
-    """The full state: nets, optimizer, replay (frames, then the rest incl. the heap), counters,
-    RNG states and the env itself (pickled mid-episode with its np_random and physics state), so
-    a resumed run continues exactly where it stopped."""
+    """The full state, so a resumed run continues exactly where it stopped, even mid-episode:
+    nets, optimizer, replay (frames, then the rest incl. the heap), counters, RNG states, and for
+    the env how the current episode began plus its actions so far (replayed on resume; simpler
+    and sturdier than pickling the env with its renderers)."""
     state = {name: getattr(run, name) for name in
              ("step", "updates", "episode", "episode_reward", "episode_losses", "episode_qs",
-              "rolling", "recent_returns", "best_score", "metrics_rows", "info", "rng", "env")}
+              "rolling", "recent_returns", "best_score", "metrics_rows", "rng", "episode_seed",
+              "episode_rng_state", "episode_actions")}
     state.update(q_net=run.q_net.state_dict(), target_net=run.target_net.state_dict(),
                  optimizer=run.optimizer.state_dict(), replay=run.replay.state_dict(),
-                 stack=list(run.stack.frames), python_rng=random.getstate(),
-                 numpy_rng=np.random.get_state(), torch_rng=torch.get_rng_state())
+                 python_rng=random.getstate(), numpy_rng=np.random.get_state(),
+                 torch_rng=torch.get_rng_state())
 
     def write(f):
         np.save(f, run.replay.frames)  # streamed to disk, never copied in memory
@@ -688,13 +711,12 @@ def load_resume_state(path, run):
     run.target_net.load_state_dict(state.pop("target_net"))
     run.optimizer.load_state_dict(state.pop("optimizer"))
     run.replay.load_state_dict(state.pop("replay"), frames)
-    run.stack.frames.extend(state.pop("stack"))
     random.setstate(state.pop("python_rng"))
     np.random.set_state(state.pop("numpy_rng"))
     torch.set_rng_state(state.pop("torch_rng"))
-    run.env.close()
     for name, value in state.items():
         setattr(run, name, value)
+    run.replay_episode()
 
 
 def resume_args(args, given):
@@ -782,6 +804,7 @@ def train(args):
                 action = int(q_values(run.q_net, run.stack.state(), device).argmax())
 
             obs, reward, terminated, truncated, run.info = run.env.step(action)
+            run.episode_actions.append(action)
             run.replay.add(obs, action, reward, terminated, episode_start=False)
             run.stack.push(obs)
             run.episode_reward += reward
