@@ -69,7 +69,7 @@ class Traffic:
     kind: np.ndarray    # int16 (C,) index into SPRITE_NAMES
     # physics' cache of which cars can matter soon (_TrafficPlan); set it to None after
     # editing the arrays by hand
-    near: "_TrafficPlan | None" = field(default=None, repr=False, compare=False)
+    plan: "_TrafficPlan | None" = field(default=None, repr=False, compare=False)
 
     @property
     def width(self):
@@ -207,9 +207,9 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     segment after the move as (z, offset, speed, width) tuples, in creation order, for the
     collision test.
     """
-    plan = traffic.near
+    plan = traffic.plan
     if plan is None or plan.steps_left == 0 or plan.dt != dt:
-        plan = traffic.near = _TrafficPlan(track, traffic, player_segment, dt, plan)
+        plan = traffic.plan = _TrafficPlan(track, traffic, player_segment, dt, plan)
     plan.steps_left -= 1
     n = track.n_segments
     length = track.length
