@@ -108,7 +108,7 @@ class _TrafficPlan:
             spread = top - float(traffic.speed.min()) * dt / SEGMENT_LENGTH
             player_margin = math.ceil(steps * (1 + top)) + 2
             car_margin = math.ceil(steps * spread) + 2
-            self.wrap_from = track.n_segments - 2 - steps * top  # a car beyond may wrap
+            self.wrap_from = track.n_segments - 2 - steps * top  # cars beyond may wrap
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
         # (few whole-array operations: they dominate the cost of a plan)
@@ -118,7 +118,7 @@ class _TrafficPlan:
         pool = (np.flatnonzero((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
                                < (hi - lo + 1) * SEGMENT_LENGTH) if hi - lo < n - 1
                 else np.arange(len(z)))
-        self.may_wrap = bool(z.max() >= self.wrap_from * SEGMENT_LENGTH)
+        self.may_wrap = np.flatnonzero(z >= self.wrap_from * SEGMENT_LENGTH).tolist()
         seg = (z[pool] // SEGMENT_LENGTH).astype(np.int64)
         ahead = (seg - player_segment) % n
         speed = traffic.speed[pool]
@@ -249,8 +249,9 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     if moved:
         traffic.offset[plan.index[moved]] = [offsets[k] for k in moved]
     traffic.z += plan.dz
-    if plan.may_wrap:
-        np.subtract(traffic.z, length, out=traffic.z, where=traffic.z >= length)
+    for car in plan.may_wrap:  # the few cars near the end of the track
+        if traffic.z[car] >= length:
+            traffic.z[car] -= length
     cars_here = []
     for k in plan.close:
         z = zs[k] + plan.dz_list[k]  # the same float operations as the numpy update
