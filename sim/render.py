@@ -6,8 +6,9 @@ Here one frame is a handful of array operations instead:
 2. `visible_segments` applies the game's hill test (back-face cull, then "far edge above maxy",
    maxy = p1.screen.y of the last drawn segment) and assigns every screen row to the segment
    the canvas would have painted last on it.
-3. Each road row is classified per column (grass, rumble, road, lane marker) by comparing
-   |column - road centre| with the row's interpolated half-width; fog is one blend per row.
+3. Each road row is cut into runs (grass, rumble, road, lane marker, ...) where |column - road
+   centre| crosses multiples of the row's interpolated half-width, and filled with one
+   np.repeat; fog is baked into per-distance colours (sprites are never fogged).
 4. Sprites, cars and the player become one batch of nearest-neighbour sampled pixels; where
    several cover a pixel, the one the game draws last (nearest) wins. Sprite alpha is binary,
    so this equals back-to-front painting.
@@ -89,11 +90,6 @@ RUN_COLOURS = _run_colours()
 SKY_PIXEL = pack(SKY)
 
 
-def js_round(x):
-    """JavaScript's Math.round: floor(x + 0.5), not round-half-even."""
-    return np.floor(np.asarray(x, dtype=np.float64) + 0.5)
-
-
 def to_gray(rgb):
     """(H, W, 3) uint8 -> (H, W, 1) uint8 luminance floor(0.2126R + 0.7152G + 0.0722B + 0.5)."""
     rgb = np.asarray(rgb)
@@ -125,7 +121,7 @@ class RoadArrays:
 class Projection:
     """The screen geometry of the DRAW_DISTANCE segments ahead of the camera (n = 0 is the
     camera's own segment). Row 0 of each (2, D) array is the near edge p1, row 1 the far edge
-    p2; screen values are rounded like the game's (JS Math.round)."""
+    p2; screen values are rounded like the game's JS Math.round, floor(v + 0.5)."""
     base: int              # track index of segment n = 0
     camera_z: np.ndarray   # (2, D) p.camera.z
     camera_y: np.ndarray   # (2, D) p.camera.y
@@ -261,20 +257,10 @@ def road_runs(centre, half_width, width):
 
 
 def _mip_levels(bitmap):
-    """The bitmap and its successive 2x2 reductions (alpha-weighted colour, coverage >= 1/2)."""
+    """The bitmap and its successive 2x2 reductions, down to one pixel wide or high."""
     levels = [bitmap]
     while min(levels[-1].shape[:2]) > 1:
-        image = levels[-1].astype(np.float64)
-        h, w = image.shape[:2]
-        image = np.pad(image, ((0, h % 2), (0, w % 2), (0, 0)))
-        blocks = image.reshape((h + 1) // 2, 2, (w + 1) // 2, 2, 4)
-        alpha = blocks[..., 3:] / 255
-        coverage = alpha.mean(axis=(1, 3))
-        rgb = (blocks[..., :3] * alpha).mean(axis=(1, 3)) / np.maximum(coverage, 1e-9)
-        level = np.zeros(coverage.shape[:2] + (4,), dtype=np.uint8)
-        level[..., :3] = np.clip(np.floor(rgb + 0.5), 0, 255)
-        level[..., 3] = np.where(coverage[..., 0] >= 0.5, 255, 0)
-        levels.append(level)
+        levels.append(sprites.box_reduce(levels[-1], 2))
     return levels
 
 

@@ -70,20 +70,27 @@ class _Pen:
                        joint="curve")
 
 
-def _finish(image):
-    """Box-filter to final size; binary alpha with colours un-premultiplied at the edges."""
-    w, h = image.width // SUPERSAMPLE, image.height // SUPERSAMPLE
-    rgba = np.asarray(image, dtype=np.float64)
-    alpha = rgba[..., 3:] / 255
-    premultiplied = np.concatenate([rgba[..., :3] * alpha, alpha], axis=2)
-    small = premultiplied.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE, 4).mean(axis=(1, 3))
-    coverage = small[..., 3:]
-    rgb = small[..., :3] / np.maximum(coverage, 1e-9)
-    out = np.zeros((h, w, 4), dtype=np.uint8)
-    out[..., :3] = np.clip(np.floor(rgb + 0.5), 0, 255)
-    out[..., 3] = np.where(coverage[..., 0] >= 0.5, 255, 0)
-    out[out[..., 3] == 0, :3] = 0
+def box_reduce(bitmap, factor):
+    """(h, w, 4) uint8 RGBA -> ceil(h/factor) x ceil(w/factor): each output pixel is the
+    alpha-weighted mean colour of its factor x factor block and opaque when at least half of
+    the block is covered (alpha stays binary; missing edge pixels count as transparent)."""
+    image = bitmap.astype(np.float64)
+    h, w = image.shape[:2]
+    image = np.pad(image, ((0, -h % factor), (0, -w % factor), (0, 0)))
+    blocks = image.reshape(image.shape[0] // factor, factor, image.shape[1] // factor, factor, 4)
+    alpha = blocks[..., 3:] / 255
+    coverage = alpha.mean(axis=(1, 3))
+    rgb = (blocks[..., :3] * alpha).mean(axis=(1, 3)) / np.maximum(coverage, 1e-9)
+    out = np.zeros(coverage.shape[:2] + (4,), dtype=np.uint8)
+    opaque = coverage[..., 0] >= 0.5
+    out[opaque, :3] = np.clip(np.floor(rgb[opaque] + 0.5), 0, 255)
+    out[opaque, 3] = 255
     return out
+
+
+def _finish(image):
+    """The supersampled drawing reduced to its final size."""
+    return box_reduce(np.asarray(image), SUPERSAMPLE)
 
 
 def _shade(colour, factor):
