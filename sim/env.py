@@ -11,8 +11,6 @@ Deviations from JavaScript Racer / the cs231n-project environment:
   road geometry is built once per env. Like the page's first post, reset plays 5 frames with
   the throttle held before the first observation; the agent's first action then covers the
   usual 4 frames (the page's first post covered those 5 frames with no choice of action).
-- As in the fork, the terminal test runs once per frame (3 updates), not per update, and a
-  stopped car is penalised, never terminal.
 - "random" tracks with track_seed=None use seed 0, so every env gets the same layout.
 """
 import bisect
