@@ -125,13 +125,26 @@ class Projection:
     base: int              # track index of segment n = 0
     camera_z: np.ndarray   # (2, D) p.camera.z
     camera_y: np.ndarray   # (2, D) p.camera.y
-    scale: np.ndarray      # (2, D) p.screen.scale = CAMERA_DEPTH / p.camera.z
-    x: np.ndarray          # (2, D) screen x of the road centre
-    y: np.ndarray          # (2, D) screen y
-    w: np.ndarray          # (2, D) screen half-width of the road
+    screen: np.ndarray     # (4, 2, D) scale, x, y, w below, in one array for one-call gathers
     player_n: int          # n of the player's segment
     player_percent: float  # how far the player is through its segment
     player_y: float        # world height of the road under the player
+
+    @property
+    def scale(self):  # (2, D) p.screen.scale = CAMERA_DEPTH / p.camera.z
+        return self.screen[0]
+
+    @property
+    def x(self):  # (2, D) screen x of the road centre
+        return self.screen[1]
+
+    @property
+    def y(self):  # (2, D) screen y
+        return self.screen[2]
+
+    @property
+    def w(self):  # (2, D) screen half-width of the road
+        return self.screen[3]
 
 
 def project(road, position, player_x, width, height):
@@ -145,14 +158,14 @@ def project(road, position, player_x, width, height):
     player_y = y1 + (y2 - y1) * player_percent
     ahead = slice(base, base + DRAW_DISTANCE)
 
-    # x += dx; dx += curve, in the game's order (cumsum adds sequentially)
+    # x += dx; dx += curve, in the game's order (accumulate adds sequentially)
     increments = np.empty(DRAW_DISTANCE)
     increments[0] = -road.curve[base] * base_percent
     increments[1:] = road.curve[base:base + DRAW_DISTANCE - 1]
-    dx = np.cumsum(increments)
+    dx = np.add.accumulate(increments)
     x = np.empty(DRAW_DISTANCE)
     x[0] = 0.0
-    np.cumsum(dx[:-1], out=x[1:])
+    np.add.accumulate(dx[:-1], out=x[1:])
     camera_x = np.empty((2, DRAW_DISTANCE))
     cam_x = player_x * ROAD_WIDTH - x          # the game's camX of p1; p2 uses cam_x - dx
     np.negative(cam_x, out=camera_x[0])
@@ -163,28 +176,30 @@ def project(road, position, player_x, width, height):
                                              * (road.segment[ahead] < base))
     else:
         camera_z = road.world_z[:, ahead] - position
+    screen = np.empty((4, 2, DRAW_DISTANCE))
+    scale, sx, sy, sw = screen
     if base_percent == 0:  # p1 of n = 0 sits exactly at the camera (the game divides by
         camera_z[0, 0] = np.inf  # zero there); it is never drawn, so give it scale 0
-        scale = CAMERA_DEPTH / camera_z
+        np.divide(CAMERA_DEPTH, camera_z, out=scale)
         camera_z[0, 0] = 0.0
     else:
-        scale = CAMERA_DEPTH / camera_z
-    sx = scale * camera_x
+        np.divide(CAMERA_DEPTH, camera_z, out=scale)
+    np.multiply(scale, camera_x, out=sx)
     sx *= width / 2
     sx += width / 2
     sx += 0.5
     np.floor(sx, out=sx)
-    sy = scale * camera_y
+    np.multiply(scale, camera_y, out=sy)
     sy *= height / 2
     np.subtract(height / 2, sy, out=sy)
     sy += 0.5
     np.floor(sy, out=sy)
-    sw = scale * ROAD_WIDTH
+    np.multiply(scale, ROAD_WIDTH, out=sw)
     sw *= width
     sw /= 2
     sw += 0.5
     np.floor(sw, out=sw)
-    return Projection(base, camera_z, camera_y, scale, sx, sy, sw,
+    return Projection(base, camera_z, camera_y, screen,
                       int((player_segment - base) % road.n_segments), player_percent, player_y)
 
 
@@ -235,11 +250,10 @@ def road_rows(proj, row_owner):
     """Per road row: (rows, n, centre, half_width) interpolated at the row's pixel centre."""
     rows = np.flatnonzero(row_owner >= 0)
     n = row_owner[rows]
-    top, bottom = proj.y[1].take(n), proj.y[0].take(n)
-    t = (bottom - (rows + 0.5)) / (bottom - top)  # 0 at the near edge, 1 at the far edge
-    x1, w1 = proj.x[0].take(n), proj.w[0].take(n)
-    centre = x1 + (proj.x[1].take(n) - x1) * t
-    half_width = w1 + (proj.w[1].take(n) - w1) * t
+    x1, x2, y1, y2, w1, w2 = proj.screen[1:].reshape(6, -1).take(n, axis=1)
+    t = (y1 - (rows + 0.5)) / (y1 - y2)  # 0 at the near edge, 1 at the far edge
+    centre = x1 + (x2 - x1) * t
+    half_width = w1 + (w2 - w1) * t
     return rows, n, centre, half_width
 
 
@@ -374,16 +388,18 @@ class Renderer:
     # --- passes ---
     def _background(self, player, player_y, rows, out):
         """Sky, hills and trees (spec A8 "Background") on the first `rows` rows of `out`."""
-        out[:rows] = SKY_PIXEL  # the canvas behind the layers
-        for (pixels, opaque, speed), rotation in zip(
-                self.layers, (player.sky_offset, player.hill_offset, player.tree_offset)):
+        for layer, ((pixels, opaque, speed), rotation) in enumerate(zip(
+                self.layers, (player.sky_offset, player.hill_offset, player.tree_offset))):
             shift = int(math.floor(self.resolution * speed * player_y + 0.5))
             start = int(math.floor(2 * self.width * rotation)) % (2 * self.width)
-            lo, hi = max(shift, 0), min(self.height + shift, rows)
-            if lo >= hi:
-                continue
+            lo, hi = min(max(shift, 0), rows), min(max(self.height + shift, 0), rows)
             window = (slice(lo - shift, hi - shift), slice(start, start + self.width))
-            np.copyto(out[lo:hi], pixels[window], where=opaque[window])
+            if layer == 0:  # the opaque sky; the canvas colour shows where it does not reach
+                out[:lo] = SKY_PIXEL
+                out[hi:rows] = SKY_PIXEL
+                out[lo:hi] = pixels[window]
+            elif lo < hi:
+                np.copyto(out[lo:hi], pixels[window], where=opaque[window])
 
     def _road(self, proj, row_owner, out):
         rows, n, centre, half_width = road_rows(proj, row_owner)
@@ -417,11 +433,11 @@ class Renderer:
         if n_sprites:
             part = slice(0, n_sprites)
             n[part] = sprite_n = self.sprite_segment[rows] - proj.base
-            scale = proj.scale[0].take(sprite_n)
+            scale, near_x, near_y = proj.screen[:3, 0].take(sprite_n, axis=1)  # at p1
             np.multiply(self.sprite_size[:, rows], scale, out=size[:, part])
-            np.add(proj.x[0].take(sprite_n), scale * self.sprite_shift[rows], out=x[part])
+            np.add(near_x, scale * self.sprite_shift[rows], out=x[part])
             x[part] += size[0, part] * self.sprite_align[rows]
-            np.subtract(proj.y[0].take(sprite_n), size[1, part], out=y[part])
+            np.subtract(near_y, size[1, part], out=y[part])
             kind[part] = self.sprite_kind[rows]
             order[part] = self.sprite_order[rows]
         if n_sprites < total:
@@ -429,8 +445,8 @@ class Renderer:
             n[part] = car_n
             percent = (traffic.z[cars] % SEGMENT_LENGTH) / SEGMENT_LENGTH
             kind[part] = car_kind = traffic.kind[cars]
-            ends = (a.take(car_n, axis=1) for a in (proj.scale, proj.x, proj.y))
-            scale, car_x, car_y = (a[0] + (a[1] - a[0]) * percent for a in ends)
+            near, far = proj.screen[:3].take(car_n, axis=2).transpose(1, 0, 2)
+            scale, car_x, car_y = near + (far - near) * percent
             np.multiply(self.kind_size.take(car_kind, axis=1), scale, out=size[:, part])
             car_x += scale * traffic.offset[cars] * (ROAD_WIDTH * self.width / 2)
             np.subtract(car_x, size[0, part] / 2, out=x[part])
@@ -464,11 +480,12 @@ class Renderer:
                                                                         [0.0]]),
                                             np.array([[w], [h]]), np.array([np.inf]), rows)
             opaque = self.atlas.opaque[source]
-            self.player_cache[kind] = (pixel[opaque], source[opaque],
-                                       pixel[opaque] // self.width, rows)
-        pixel, source, row, rows = self.player_cache[kind]
+            row_start = np.searchsorted(pixel[opaque] // self.width, np.arange(rows + 1))
+            self.player_cache[kind] = (pixel[opaque], source[opaque], row_start.tolist(), rows)
+        pixel, source, row_start, rows = self.player_cache[kind]
         top = math.floor(bottom - rows + 0.5)
-        first, last = np.searchsorted(row, [-top, self.height - top])  # rows on screen
+        first = row_start[min(max(-top, 0), rows)]  # only the rows on screen
+        last = row_start[min(max(self.height - top, 0), rows)]
         priority = (DRAW_DISTANCE - n) * SEGMENT_SLOTS + PLAYER_SLOT
         return priority, pixel[first:last] + top * self.width, source[first:last]
 
