@@ -100,15 +100,16 @@ class _TrafficPlan:
         n = track.n_segments
         steps = PLAN_STEPS
         if previous is not None and previous.dt == dt:  # car speeds never change
-            self.dz, self.wrap_from = previous.dz, previous.wrap_from
+            self.dz, self.wrap_from, self.reach = previous.dz, previous.wrap_from, previous.reach
             player_margin, car_margin = previous.margins
         else:
             self.dz = traffic.speed * dt
-            top = float(traffic.speed.max()) * dt / SEGMENT_LENGTH
+            top = float(traffic.speed.max()) * dt / SEGMENT_LENGTH  # segments per update
             spread = top - float(traffic.speed.min()) * dt / SEGMENT_LENGTH
             player_margin = math.ceil(steps * (1 + top)) + 2
             car_margin = math.ceil(steps * spread) + 2
             self.wrap_from = track.n_segments - 2 - steps * top  # cars beyond may wrap
+            self.reach = math.ceil(top)  # segments a car can enter in one update
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
         # (few whole-array operations: they dominate the cost of a plan)
@@ -146,6 +147,7 @@ class _TrafficPlan:
         members = np.flatnonzero(involved)  # positions in pool, ascending = creation order
         position = dict(zip(members.tolist(), range(len(members))))
         self.index = pool[members]
+        self.cars = self.index.tolist()
         self.steering = [(position[k], []) for k in candidates[steering].tolist()]
         for row, j in zip(*(a.tolist() for a in np.nonzero(blocks[steering]))):
             self.steering[row][1].append(position[j])  # row-major: creation order per car
@@ -214,8 +216,9 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     n = track.n_segments
     length = track.length
     offsets, speeds, widths = plan.offsets, plan.speeds, plan.widths
-    zs = traffic.z[plan.index].tolist()
-    segs = [int(z // SEGMENT_LENGTH) for z in zs]
+    involved_z = traffic.z[plan.index]
+    zs = involved_z.tolist()
+    segs = (involved_z // SEGMENT_LENGTH).tolist()  # whole-number floats
     moved = []
     lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
     window_end, behind_from = DRAW_DISTANCE + AI_LOOKAHEAD, n - AI_BEHIND
@@ -246,14 +249,16 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
         else:
             continue
         moved.append(k)
-    if moved:
-        traffic.offset[plan.index[moved]] = [offsets[k] for k in moved]
+    for k in moved:
+        traffic.offset[plan.cars[k]] = offsets[k]
     traffic.z += plan.dz
     for car in plan.may_wrap:  # the few cars near the end of the track
         if traffic.z[car] >= length:
             traffic.z[car] -= length
     cars_here = []
     for k in plan.close:
+        if (player_segment - segs[k]) % n > plan.reach:  # too far behind to get there
+            continue
         z = zs[k] + plan.dz_list[k]  # the same float operations as the numpy update
         if z >= length:
             z -= length
