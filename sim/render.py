@@ -359,12 +359,26 @@ class Renderer:
                                    self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE
                                                           * ROAD_WIDTH)))
         self._prepare_roadside(track)
-        self.frame_pixels = np.empty((height, width), dtype=np.uint32)
-        self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(height, width, 4)
-        self.frame = np.empty((height, width, 3), dtype=np.uint8)
-        self.font = ImageFont.load_default() if human else None
         self.screen_limit = np.array([[width], [height]])  # (2, 1) columns, rows
         self.player_cache = {}  # sprite kind -> its opaque pixels at the top of the screen
+        self._allocate_frame()
+
+    def _allocate_frame(self):
+        """The frame buffers: packed pixels, their bytes (a view) and the RGB output."""
+        self.frame_pixels = np.empty((self.height, self.width), dtype=np.uint32)
+        self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(self.height, self.width, 4)
+        self.frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self.font = ImageFont.load_default() if self.human else None
+
+    def __getstate__(self):  # a pickled view would come back as a copy, and fonts do not pickle
+        state = self.__dict__.copy()
+        for buffer in ("frame_pixels", "frame_bytes", "frame", "font"):
+            del state[buffer]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._allocate_frame()
 
     def _prepare_roadside(self, track):
         """Roadside sprites by unwrapped segment 0..N+D-1 (the first D segments' sprites are

@@ -1,6 +1,7 @@
 """The renderer (sim/render.py) against spec A8: geometry invariants, hills and clipping, sizes,
 determinism, and a slow per-segment reference of the game's projection and road pass."""
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -236,6 +237,16 @@ def test_same_state_gives_the_same_frame():
     assert human.shape == (360, 480, 3)
     # traffic and sprites are drawn
     assert (Renderer(track, 84, 84).render(state, None) != a).any()
+
+
+def test_renderer_survives_pickling():
+    track = make_track("v2")
+    renderer = Renderer(track, 84, 84, human=True)
+    first = renderer.render(player(5000.0), None).copy()
+    copy = pickle.loads(pickle.dumps(renderer))
+    np.testing.assert_array_equal(copy.render(player(5000.0), None), first)
+    moved = copy.render(player(90000.0), None)  # its buffers are live, not stale copies
+    assert (moved != first).any()
 
 
 def test_background_layers_rotate_with_their_offsets():
