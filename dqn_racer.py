@@ -68,9 +68,10 @@ class Args:
     tensorboard: bool = arg(False, "also write TensorBoard scalars (needs the tensorboard package)")
     resume: str = arg("", "continue the stopped run in this folder (runs/<name>) exactly")
     # environment
-    env_id: str = arg("Racer-v0", "Gymnasium id", ["Racer-v0", "RacerTraffic-v0"])
     track: str = arg("v2", "track", ["v2", "v4", "easy", "straight", "random"])
-    traffic: int = arg(0, "number of traffic cars")
+    traffic: int = arg(0, "number of traffic cars (RacerTraffic-v0: --track v4 --traffic 200 "
+                       "--sprites)")
+    sprites: bool = arg(False, "roadside sprites (trees, billboards) that end an episode when hit")
     reward: str = arg("R2", "reward function of the paper: R1 (eq. 8), R2 (eq. 9) or another of "
                       "sim.rewards.REWARDS")
     action_set: str = arg("3", "actions: 3 (faster + left/right/straight) or 9 (all keys)",
@@ -409,10 +410,9 @@ class UniformReplay:
         return {name: getattr(self, name) for name in
                 ("actions", "rewards", "terminated", "episode_start", "num_added", "rng")}
 
-    def load_state_dict(self, state, frames):
+    def load_state_dict(self, state):
         for name, value in state.items():
             setattr(self, name, value)
-        self.frames = frames
 
 
 class PrioritizedReplay(UniformReplay):
@@ -551,7 +551,8 @@ def make_optimizer(args, params):
 def make_env(args, render_mode=None, max_laps=None):
     import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
 
-    return gym.make(args.env_id, track=args.track, traffic=args.traffic, obs_mode=args.obs_mode,
+    return gym.make("Racer-v0", track=args.track, traffic=args.traffic, sprites=args.sprites,
+                    obs_mode=args.obs_mode,
                     obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
                     reward=args.reward, x_bound=args.x_bound, max_steps=args.max_episode_steps,
                     max_laps=max_laps, render_mode=render_mode)
@@ -684,9 +685,9 @@ class Run:
 
 def save_resume_state(path, run):
     """The full state, so a resumed run continues exactly where it stopped, even mid-episode:
-    nets, optimizer, replay (frames, then the rest incl. the heap), counters, RNG states, and for
-    the env how the current episode began plus its actions so far (replayed on resume; simpler
-    and sturdier than pickling the env with its renderers)."""
+    nets, optimizer, replay (the heap included; its frames as raw bytes after the pickle),
+    counters, RNG states, and for the env how the current episode began plus its actions so far
+    (replayed on resume: simpler and sturdier than pickling the env with its renderers)."""
     state = {name: getattr(run, name) for name in
              ("step", "updates", "episode", "episode_reward", "episode_losses", "episode_qs",
               "rolling", "recent_returns", "best_score", "metrics_rows", "rng", "episode_seed",
@@ -697,20 +698,23 @@ def save_resume_state(path, run):
                  torch_rng=torch.get_rng_state())
 
     def write(f):
-        np.save(f, run.replay.frames)  # streamed to disk, never copied in memory
         pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+        # then the stored frames as raw bytes: written from the array itself, never copied
+        f.write(memoryview(run.replay.frames[:len(run.replay)]).cast("B"))
 
     atomic_write(path, write)
 
 
 def load_resume_state(path, run):
     with open(path, "rb") as f:
-        frames = np.load(f)
         state = pickle.load(f)
+        run.replay.load_state_dict(state.pop("replay"))
+        frames = memoryview(run.replay.frames[:len(run.replay)]).cast("B")
+        if f.readinto(frames) != frames.nbytes:
+            raise RuntimeError(f"--resume: {path} is truncated")
     run.q_net.load_state_dict(state.pop("q_net"))
     run.target_net.load_state_dict(state.pop("target_net"))
     run.optimizer.load_state_dict(state.pop("optimizer"))
-    run.replay.load_state_dict(state.pop("replay"), frames)
     random.setstate(state.pop("python_rng"))
     np.random.set_state(state.pop("numpy_rng"))
     torch.set_rng_state(state.pop("torch_rng"))
@@ -788,13 +792,13 @@ def train(args):
     previous_handler = signal.signal(signal.SIGINT, lambda *_: stop.append(True))
     progress = tqdm(total=args.total_steps, initial=run.step, unit="step", dynamic_ncols=True,
                     disable=None)
-    learning_clock = None  # (time, step) when learning started, for the steps/s of the loop
+    learning_clock = None  # (wall time, CPU time, step) when learning started, for steps/s
     last_clock = (time.perf_counter(), run.step)
     try:
         while run.step < args.total_steps and not stop:
             learning = run.step >= args.learning_starts
             if learning and learning_clock is None:
-                learning_clock = (time.perf_counter(), run.step)
+                learning_clock = (time.perf_counter(), time.process_time(), run.step)
             # epsilon-greedy; the first learning_starts steps are uniformly random (warm-up)
             epsilon = linear_epsilon(run.step, args.eps_start, args.eps_end, args.eps_decay_steps)
             explore = run.rng.random() < epsilon
@@ -861,7 +865,7 @@ def train(args):
             progress.update(1)
             if run.step % args.checkpoint_every == 0:
                 save_checkpoints()
-        loop_end = time.perf_counter()
+        loop_end = (time.perf_counter(), time.process_time())
         if run.step % args.checkpoint_every != 0:
             save_checkpoints()
         if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for a best window
@@ -876,8 +880,11 @@ def train(args):
     summary = {"run_dir": run_dir, "step": run.step, "updates": run.updates,
                "episodes": run.episode, "interrupted": bool(stop)}
     if learning_clock is not None:
-        seconds = loop_end - learning_clock[0]
-        summary["learning_steps_per_second"] = (run.step - learning_clock[1]) / max(seconds, 1e-9)
+        steps = run.step - learning_clock[2]
+        summary["learning_steps_per_second"] = steps / max(loop_end[0] - learning_clock[0], 1e-9)
+        # CPU seconds of this process: less disturbed than wall time on a shared machine
+        summary["learning_steps_per_cpu_second"] = steps / max(loop_end[1] - learning_clock[1],
+                                                               1e-9)
     if stop:
         print(f"interrupted: saved the run at step {run.step}; continue with "
               f"python dqn_racer.py --resume {run_dir}")

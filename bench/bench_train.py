@@ -6,7 +6,8 @@ For uniform and prioritized replay, in the same process:
   bare: the same network work and nothing else: a greedy forward for one state every step and
         one learn() on a fixed minibatch every --train-frequency steps (no env, no replay).
 The ratio loop / bare is the share of the bound the loop reaches (goal: >= 0.9). Each loop run is
-paired with a bare run just before it, because on a shared machine the speed drifts.
+paired with a bare run just before it, because on a shared machine the speed drifts; the ratio of
+steps per CPU second of this process is printed too, as it is less disturbed by other programs.
 
     python bench/bench_train.py                    # defaults: the script's default network
     python bench/bench_train.py --steps 4000 --repeats 3
@@ -25,7 +26,8 @@ import dqn_racer  # noqa: E402
 
 
 def bare_steps_per_second(args, steps):
-    """Agent steps/s of only the network work: act every step, learn every train_frequency."""
+    """(steps per wall second, steps per CPU second) of only the network work: act every step,
+    learn every train_frequency steps."""
     device = torch.device("cpu")
     config = dqn_racer.network_config(args)
     q_net = dqn_racer.make_network(config, device)
@@ -41,18 +43,18 @@ def bare_steps_per_second(args, steps):
         np.ones(args.batch_size, np.float32), np.arange(args.batch_size))
     state = batch.states[0]
     dqn_racer.learn(q_net, target_net, optimizer, batch, args, device)  # warm up
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for step in range(1, steps + 1):
         dqn_racer.q_values(q_net, state, device).argmax()
         if step % args.train_frequency == 0:
             dqn_racer.learn(q_net, target_net, optimizer, batch, args, device)
-    return steps / (time.perf_counter() - start)
+    return steps / (time.perf_counter() - start), steps / (time.process_time() - cpu_start)
 
 
 def loop_steps_per_second(args):
     with tempfile.TemporaryDirectory() as runs_dir:
         summary = dqn_racer.train(dqn_racer.Args(**{**vars(args), "runs_dir": runs_dir}))
-    return summary["learning_steps_per_second"]
+    return summary["learning_steps_per_second"], summary["learning_steps_per_cpu_second"]
 
 
 def main():
@@ -74,10 +76,12 @@ def main():
             threads=cli.threads, track=cli.track)
         dqn_racer.seed_everything(args.seed, torch.device("cpu"), args.threads)
         for repeat in range(cli.repeats):
-            bare = bare_steps_per_second(args, cli.steps)
-            loop = loop_steps_per_second(args)
-            print(f"{name:12s} run {repeat}: loop {loop:7.1f} steps/s, bare network bound "
-                  f"{bare:7.1f} steps/s, ratio {loop / bare:.3f}", flush=True)
+            bare, bare_cpu = bare_steps_per_second(args, cli.steps)
+            loop, loop_cpu = loop_steps_per_second(args)
+            print(f"{name:12s} run {repeat}: loop {loop:6.1f} steps/s, bare network bound "
+                  f"{bare:6.1f} steps/s, ratio {loop / bare:.3f} | per CPU second: loop "
+                  f"{loop_cpu:6.1f}, bare {bare_cpu:6.1f}, ratio {loop_cpu / bare_cpu:.3f}",
+                  flush=True)
 
 
 if __name__ == "__main__":
