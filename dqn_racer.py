@@ -1,10 +1,14 @@
 """DQN Racer: a Deep Q-Network learns to drive a pseudo-3D racing car from pixels.
 
 One readable script, in the order of the Methods section of "Deep Reinforcement Learning for
-Simulated Autonomous Vehicle Control" (Yu, Palefsky-Smith, Bedi; CS231n): the Q-learning error
-(eqs. 1-3), the Nature CNN of Figure 1, experience replay, the target network, Double DQN (4),
-the loss (5), prioritized replay with TD errors (6); then the training loop, checkpoints and
+Simulated Autonomous Vehicle Control" (Yu, Palefsky-Smith, Bedi; CS231n): the Nature CNN of
+Figure 1, experience replay, the Q-learning error with a target network (eqs. 1-3), Double DQN
+(4), the loss (5), prioritized replay with TD errors (6); then the training loop, checkpoints and
 evaluation. Search for "(4)" to find equation (4).
+
+A run writes runs/<name>/: config.json, metrics.csv (one row per episode), step_<N>.pt every
+--checkpoint-every steps, last.pt, best.pt (weights + the config the net was built for, for
+--eval) and resume.state (everything --resume needs). Ctrl-C saves all of them before exiting.
 
     python dqn_racer.py                                   # train with the default settings
     python dqn_racer.py --help                            # every option of the paper is a flag
@@ -21,7 +25,6 @@ import os
 import pickle
 import random
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -186,95 +189,6 @@ def validate(args):
 
 
 # ---------------------------------------------------------------------------------------------
-# Q-learning: the error of eqs. (1)-(3), Double DQN (4), the loss (5) and the TD error (6).
-# Each takes batched tensors; `terminated` is 1.0 where the episode really ended (a crash or
-# leaving the road). An episode cut off by a time limit (truncated) is NOT terminal: its next
-# state still has a value, so the target bootstraps from it. Hence (1 - terminated), never
-# (1 - done).
-# ---------------------------------------------------------------------------------------------
-
-
-def q_learning_target(rewards, terminated, gamma, next_q_target):
-    """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a').
-
-    next_q_target: (B, A) target-network values Q^(s', .). Eq. (1) is the same with the online
-    net in place of the target net Q^.
-    """
-    return rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values
-
-
-def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
-    """Double DQN target of eq. (4): y = r + gamma (1 - terminated) Q^(s', argmax_a Q(s', a)).
-
-    The ONLINE net selects the action on s' (next_q_online), the TARGET net evaluates it
-    (next_q_target); separating selection from evaluation reduces the overestimation of max.
-    Ties in the argmax go to the lowest action index (torch.argmax).
-    """
-    best_next_action = next_q_online.argmax(dim=1, keepdim=True)
-    next_value = next_q_target.gather(1, best_next_action).squeeze(1)
-    return rewards + gamma * (1.0 - terminated) * next_value
-
-
-def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_target):
-    """The original project's "double DQN" (spec B7, B16.1), kept for the silent-bug lab.
-
-    Like eq. (4) but the online net's argmax is taken on the CURRENT state s (q_online_s), not on
-    s'. It trains without any error message and simply learns worse values.
-    """
-    wrong_action = q_online_s.argmax(dim=1, keepdim=True)
-    next_value = next_q_target.gather(1, wrong_action).squeeze(1)
-    return rewards + gamma * (1.0 - terminated) * next_value
-
-
-def td_errors(targets, q_taken):
-    """TD error of eq. (6): delta_j = y_j - Q(phi_j, a_j; theta), per sample (B,)."""
-    return targets - q_taken
-
-
-def huber_loss(delta, weights=None):
-    """True Huber loss with threshold 1: 0.5 x^2 for |x| <= 1, |x| - 0.5 beyond; batch mean.
-
-    Its gradient is x inside and sign(x) outside: continuous, bounded by 1. `weights` (B,) are
-    the importance-sampling weights of prioritized replay (None: all 1).
-    """
-    per_sample = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=1.0)
-    if weights is not None:
-        per_sample = per_sample * weights
-    return per_sample.mean()
-
-
-def paper_loss(delta, weights=None):
-    """The paper's loss, eq. (5): min(|x|, x^2); batch mean.
-
-    The original project called it "Huber", but it has no factor 1/2: it equals x^2 for |x| < 1
-    and |x| beyond, so its gradient 2x reaches 2 just below |x| = 1 and jumps down to 1 above it
-    (spec B7). Kept for comparison; `weights` as in huber_loss.
-    """
-    per_sample = torch.minimum(delta.abs(), delta * delta)
-    if weights is not None:
-        per_sample = per_sample * weights
-    return per_sample.mean()
-
-
-def linear_epsilon(step, start, end, decay_steps):
-    """Exploration rate: linear from `start` at step 0 to `end` at `decay_steps`, then constant.
-
-    The original agent forgot to clamp it (spec B16.3): epsilon went below 0.1, and below 0 after
-    ~555k steps.
-    """
-    return end + (start - end) * max(0.0, 1.0 - step / decay_steps)
-
-
-def linear_beta(step, beta0, total_steps):
-    """Prioritized replay's importance exponent: linear from beta0 at step 0 to 1 at total_steps.
-
-    Schaul et al. anneal beta to 1 so the importance weights fully correct the sampling bias by the
-    end of training, when the value estimates matter most.
-    """
-    return min(1.0, beta0 + (1.0 - beta0) * step / total_steps)
-
-
-# ---------------------------------------------------------------------------------------------
 # Figure 1: the Nature CNN (Mnih et al. 2015).
 # ---------------------------------------------------------------------------------------------
 
@@ -415,6 +329,111 @@ class UniformReplay:
             setattr(self, name, value)
 
 
+class FrameStack:
+    """The agent's current state: the last `history` frames, the first frame repeated at a reset
+    (the same rule the replay uses to rebuild states)."""
+
+    def __init__(self, history):
+        self.frames = collections.deque(maxlen=history)
+
+    def reset(self, frame):
+        self.frames.extend([frame] * self.frames.maxlen)
+
+    def push(self, frame):
+        self.frames.append(frame)
+
+    def state(self):
+        return np.concatenate(self.frames, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Q-learning: the error of eqs. (1)-(3) with the target network Q^ (a copy of the online net,
+# refreshed every C = --target-period updates in train()), Double DQN (4), the loss (5) and the
+# TD error (6).
+# Each takes batched tensors; `terminated` is 1.0 where the episode really ended (a crash or
+# leaving the road). An episode cut off by a time limit (truncated) is NOT terminal: its next
+# state still has a value, so the target bootstraps from it. Hence (1 - terminated), never
+# (1 - done).
+# ---------------------------------------------------------------------------------------------
+
+
+def q_learning_target(rewards, terminated, gamma, next_q_target):
+    """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a').
+
+    next_q_target: (B, A) target-network values Q^(s', .). Eq. (1) is the same with the online
+    net in place of the target net Q^.
+    """
+    return rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values
+
+
+def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
+    """Double DQN target of eq. (4): y = r + gamma (1 - terminated) Q^(s', argmax_a Q(s', a)).
+
+    The ONLINE net selects the action on s' (next_q_online), the TARGET net evaluates it
+    (next_q_target); separating selection from evaluation reduces the overestimation of max.
+    Ties in the argmax go to the lowest action index (torch.argmax).
+    """
+    best_next_action = next_q_online.argmax(dim=1, keepdim=True)
+    next_value = next_q_target.gather(1, best_next_action).squeeze(1)
+    return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_target):
+    """The original project's "double DQN" (spec B7, B16.1), kept for the silent-bug lab.
+
+    Like eq. (4) but the online net's argmax is taken on the CURRENT state s (q_online_s), not on
+    s'. It trains without any error message and simply learns worse values.
+    """
+    wrong_action = q_online_s.argmax(dim=1, keepdim=True)
+    next_value = next_q_target.gather(1, wrong_action).squeeze(1)
+    return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def td_errors(targets, q_taken):
+    """TD error of eq. (6): delta_j = y_j - Q(phi_j, a_j; theta), per sample (B,)."""
+    return targets - q_taken
+
+
+def huber_loss(delta, weights=None):
+    """True Huber loss with threshold 1: 0.5 x^2 for |x| <= 1, |x| - 0.5 beyond; batch mean.
+
+    Its gradient is x inside and sign(x) outside: continuous, bounded by 1. `weights` (B,) are
+    the importance-sampling weights of prioritized replay (None: all 1).
+    """
+    per_sample = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=1.0)
+    if weights is not None:
+        per_sample = per_sample * weights
+    return per_sample.mean()
+
+
+def paper_loss(delta, weights=None):
+    """The paper's loss, eq. (5): min(|x|, x^2); batch mean.
+
+    The original project called it "Huber", but it has no factor 1/2: it equals x^2 for |x| < 1
+    and |x| beyond, so its gradient 2x reaches 2 just below |x| = 1 and jumps down to 1 above it
+    (spec B7). Kept for comparison; `weights` as in huber_loss.
+    """
+    per_sample = torch.minimum(delta.abs(), delta * delta)
+    if weights is not None:
+        per_sample = per_sample * weights
+    return per_sample.mean()
+
+
+def linear_epsilon(step, start, end, decay_steps):
+    """Exploration rate: linear from `start` at step 0 to `end` at `decay_steps`, then constant.
+
+    The original agent forgot to clamp it (spec B16.3): epsilon went below 0.1, and below 0 after
+    ~555k steps.
+    """
+    return end + (start - end) * max(0.0, 1.0 - step / decay_steps)
+
+
+# ---------------------------------------------------------------------------------------------
+# Prioritized replay (Schaul et al. 2016): transitions with a large TD error (6) are replayed
+# more often; importance-sampling weights, annealed with beta, correct the bias.
+# ---------------------------------------------------------------------------------------------
+
+
 class PrioritizedReplay(UniformReplay):
     """Rank-based prioritized replay (Schaul et al. 2016, appendix B2) with replay_ext's heap.
 
@@ -463,21 +482,13 @@ def make_replay(args, frame_shape):
     return UniformReplay(args.replay_size, frame_shape, args.history, args.seed)
 
 
-class FrameStack:
-    """The agent's current state: the last `history` frames, the first frame repeated at a reset
-    (the same rule the replay uses to rebuild states)."""
+def linear_beta(step, beta0, total_steps):
+    """Prioritized replay's importance exponent: linear from beta0 at step 0 to 1 at total_steps.
 
-    def __init__(self, history):
-        self.frames = collections.deque(maxlen=history)
-
-    def reset(self, frame):
-        self.frames.extend([frame] * self.frames.maxlen)
-
-    def push(self, frame):
-        self.frames.append(frame)
-
-    def state(self):
-        return np.concatenate(self.frames, axis=-1)
+    Schaul et al. anneal beta to 1 so the importance weights fully correct the sampling bias by the
+    end of training, when the value estimates matter most.
+    """
+    return min(1.0, beta0 + (1.0 - beta0) * step / total_steps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -633,7 +644,6 @@ class Run:
     """Everything a stopped run needs to continue exactly (see save_resume_state)."""
 
     def __init__(self, args, device):
-        self.args = args
         self.env = make_env(args)
         frame_shape = self.env.observation_space.shape
         self.n_actions = self.env.action_space.n

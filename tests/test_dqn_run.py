@@ -99,6 +99,25 @@ def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_
         "after Ctrl-C and --resume the metrics must equal those of an uninterrupted run")
 
 
+@pytest.mark.parametrize("flags", [
+    ["--obs-mode", "gray", "--history", "4", "--prioritized", "--no-double", "--double-bug",
+     "--loss", "paper", "--optimizer", "adagrad", "--max-grad-norm", "10"],
+    ["--action-set", "9", "--no-double", "--optimizer", "adam", "--reward", "R1", "--track", "v4",
+     "--traffic", "20", "--sprites"],
+])
+def test_other_options_train_and_resume(dqn, tmp_path, flags):
+    """The paper's other options run through the same loop, checkpoint and resume."""
+    summary = train(dqn, tmp_path, "options", "--total-steps", "160", "--checkpoint-every", "80",
+                    *flags)
+    assert summary["updates"] == (160 - 100) // 4
+    _, saved = dqn.load_weights(str(tmp_path / "options" / "last.pt"))
+    given = dict(zip(flags[::2], flags[1::2]))
+    assert saved["history"] == int(given.get("--history", 1))
+    assert saved["action_set"] == given.get("--action-set", "3")
+    resumed = dqn.main(["--resume", str(tmp_path / "options"), "--total-steps", "200"])
+    assert resumed["step"] == 200
+
+
 def test_eval_json_and_gif(dqn, smoke_run, tmp_path, capsys):
     checkpoint = str(smoke_run[0] / "smoke" / "best.pt")
     json_path, gif_path = tmp_path / "summary.json", tmp_path / "drive.gif"
