@@ -181,7 +181,9 @@ class RacerEnv(gym.Env):
             _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
         if self.sprites:
             self.track = with_sprites(self.road, self.np_random)
-            self._obs_renderer = self._human_renderer = None  # they hold the sprite layout
+            for renderer in (self._obs_renderer, self._human_renderer):
+                if renderer is not None:  # same road: keep its prepared arrays
+                    renderer.set_sprites(self.track)
         for _ in range(100):
             if self._start_episode(random_start_steps):
                 break

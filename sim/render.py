@@ -380,6 +380,19 @@ class Renderer:
         self.__dict__.update(state)
         self._allocate_frame()
 
+    def set_sprites(self, track):
+        """Draw `track`'s roadside sprites from now on: the same road with a new sprite layout
+        (a with_sprites copy), so the per-track road arrays and caches are kept."""
+        same_road = track.n_segments == self.road.n_segments and all(
+            np.array_equal(a, b) for a, b in ((track.curve, self.track.curve),
+                                              (track.y1, self.track.y1),
+                                              (track.color, self.track.color)))
+        if not same_road:
+            raise ValueError(f"set_sprites needs the renderer's road; track {track.name!r} "
+                             f"differs from {self.track.name!r}")
+        self.track = track
+        self._prepare_roadside(track)
+
     def _prepare_roadside(self, track):
         """Roadside sprites by unwrapped segment 0..N+D-1 (the first D segments' sprites are
         repeated after the last), so those of segments base+1..base+D-1 are one slice."""
