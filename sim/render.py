@@ -147,6 +147,14 @@ class Projection:
         return self.screen[3]
 
 
+@functools.cache
+def _screen_transform(width, height):
+    """(3, 1, 1) factors and centres taking scale * (camera x, camera y, ROAD_WIDTH) to screen
+    x, y and half-width."""
+    return (np.array([width / 2, -height / 2, width / 2])[:, None, None],
+            np.array([width / 2, height / 2, 0.0])[:, None, None])
+
+
 def project(road, position, player_x, width, height):
     """Project segments base..base+D-1 like spec A8 steps 1-5, all n at once (road: RoadArrays)."""
     base = int(position // SEGMENT_LENGTH) % road.n_segments
@@ -166,39 +174,35 @@ def project(road, position, player_x, width, height):
     x = np.empty(DRAW_DISTANCE)
     x[0] = 0.0
     np.add.accumulate(dx[:-1], out=x[1:])
-    camera_x = np.empty((2, DRAW_DISTANCE))
+    # camera x, camera y and a row of ROAD_WIDTH: x, y and w are then one chain of array ops
+    camera = np.empty((3, 2, DRAW_DISTANCE))
     cam_x = player_x * ROAD_WIDTH - x          # the game's camX of p1; p2 uses cam_x - dx
-    np.negative(cam_x, out=camera_x[0])
-    np.subtract(dx, cam_x, out=camera_x[1])
-    camera_y = road.world_y[:, ahead] - (player_y + CAMERA_HEIGHT)
+    np.negative(cam_x, out=camera[0, 0])
+    np.subtract(dx, cam_x, out=camera[0, 1])
+    camera_y = camera[1]
+    np.subtract(road.world_y[:, ahead], player_y + CAMERA_HEIGHT, out=camera_y)
+    camera[2] = ROAD_WIDTH
     if base + DRAW_DISTANCE > road.n_segments:  # looped segments: camZ = position - length
         camera_z = road.world_z[:, ahead] - (position - road.length
                                              * (road.segment[ahead] < base))
     else:
         camera_z = road.world_z[:, ahead] - position
     screen = np.empty((4, 2, DRAW_DISTANCE))
-    scale, sx, sy, sw = screen
+    scale, xyw = screen[0], screen[1:]
     if base_percent == 0:  # p1 of n = 0 sits exactly at the camera (the game divides by
         camera_z[0, 0] = np.inf  # zero there); it is never drawn, so give it scale 0
         np.divide(CAMERA_DEPTH, camera_z, out=scale)
         camera_z[0, 0] = 0.0
     else:
         np.divide(CAMERA_DEPTH, camera_z, out=scale)
-    np.multiply(scale, camera_x, out=sx)
-    sx *= width / 2
-    sx += width / 2
-    sx += 0.5
-    np.floor(sx, out=sx)
-    np.multiply(scale, camera_y, out=sy)
-    sy *= height / 2
-    np.subtract(height / 2, sy, out=sy)
-    sy += 0.5
-    np.floor(sy, out=sy)
-    np.multiply(scale, ROAD_WIDTH, out=sw)
-    sw *= width
-    sw /= 2
-    sw += 0.5
-    np.floor(sw, out=sw)
+    # round(W/2 + s cx W/2), round(H/2 - s cy H/2), round(s ROAD_WIDTH W/2), the same float
+    # results as the game's expressions (halving is exact, a + -b is a - b)
+    factor, centre = _screen_transform(width, height)
+    np.multiply(scale, camera, out=xyw)
+    xyw *= factor
+    xyw += centre
+    xyw += 0.5
+    np.floor(xyw, out=xyw)
     return Projection(base, camera_z, camera_y, screen,
                       int((player_segment - base) % road.n_segments), player_percent, player_y)
 
@@ -609,7 +613,7 @@ class Renderer:
         self._road(proj, row_owner, pixels)
         self._sprites(self._instances(proj, drawn, drawn_maxy, traffic),
                       self._player_pixels(proj, player), pixels)
-        for channel in range(3):
+        for channel in range(3):  # three plain copies beat one strided copyto by 3x
             self.frame[..., channel] = self.frame_bytes[..., channel]
         if self.human:
             self._hud(player, self.frame)
