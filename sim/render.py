@@ -68,6 +68,7 @@ KIND = {name: i for i, name in enumerate(SPRITE_NAMES)}
 # draw-order slots inside one segment: cars, then roadside sprites, then the player (spec A8.6)
 CAR_SLOT, SPRITE_SLOT, PLAYER_SLOT = 0, 1 << 20, 1 << 21
 SEGMENT_SLOTS = 1 << 22
+SOURCE_MASK = (1 << 32) - 1  # the atlas index in a packed sample key
 
 
 def pack(rgb):
@@ -246,8 +247,10 @@ def visible_segments(proj, height):
 
 def segment_clip(drawn, drawn_maxy, height, n):
     """The game's segment.clip of segments n: maxy when the road pass came to them."""
-    last_drawn_before = np.searchsorted(drawn, n, side="left") - 1
-    return np.array(drawn_maxy + [height], dtype=np.float64)[last_drawn_before]
+    # clip of every n = 0..D-1: height up to the first drawn segment, then each drawn one's maxy
+    ends = np.array([-1] + drawn + [DRAW_DISTANCE - 1])
+    by_n = np.repeat(np.array([height] + drawn_maxy, dtype=np.float64), np.diff(ends))
+    return by_n.take(n)
 
 
 def road_rows(proj, row_owner):
@@ -353,8 +356,7 @@ class Renderer:
         self.road = RoadArrays(track)
         self.track, self.width, self.height, self.human = track, width, height, human
         self.resolution = height / 480
-        self.layers = [(*background_layer(name, width, height), speed) for name, speed in
-                       (("sky", SKY_SPEED), ("hills", HILL_SPEED), ("trees", TREE_SPEED))]
+        self.layers = [background_layer(name, width, height) for name in ("sky", "hills", "trees")]
         self.atlas = sprite_atlas()
         # sprite pixels per unit of projected scale. The game uses W/2 for both sizes; heights
         # here use H * 2/3 instead, which is the same on 4:3 screens (480x360 ...) and keeps
@@ -362,21 +364,27 @@ class Renderer:
         self.kind_size = np.stack((self.atlas.source_w * (width / 2 * SPRITE_SCALE * ROAD_WIDTH),
                                    self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE
                                                           * ROAD_WIDTH)))
+        # cars: the same per-kind box, centred on the car (the offset is added per frame)
+        self.car_box = np.stack((-self.kind_size[0] / 2, -self.kind_size[1], *self.kind_size))
         self._prepare_roadside(track)
         self.screen_limit = np.array([[width], [height]])  # (2, 1) columns, rows
         self.player_cache = {}  # sprite kind -> its opaque pixels at the top of the screen
         self._allocate_frame()
 
     def _allocate_frame(self):
-        """The frame buffers: packed pixels, their bytes (a view) and the RGB output."""
+        """The frame buffers: packed pixels, their bytes (a view), the RGB output, the kept
+        background composite and the sprite pass's scratch."""
         self.frame_pixels = np.empty((self.height, self.width), dtype=np.uint32)
         self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(self.height, self.width, 4)
         self.frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self.winner = np.empty(self.height * self.width, dtype=np.int64)  # _sprites' scratch
+        self.background = np.empty((self.height, self.width), dtype=np.uint32)
+        self.background_placement = None  # of the layers composited in self.background
         self.font = ImageFont.load_default() if self.human else None
 
     def __getstate__(self):  # a pickled view would come back as a copy, and fonts do not pickle
         state = self.__dict__.copy()
-        for buffer in ("frame_pixels", "frame_bytes", "frame", "font"):
+        for buffer in ("frame_pixels", "frame_bytes", "frame", "winner", "background", "font"):
             del state[buffer]
         return state
 
@@ -410,19 +418,36 @@ class Renderer:
         kind = again(track.sprite_kind.astype(np.int64))
         offset = again(track.sprite_offset)
         self.sprite_kind = kind
-        self.sprite_size = self.kind_size[:, kind]  # (2, M) width, height per unit scale
-        self.sprite_shift = offset * ROAD_WIDTH * self.width / 2  # screen x per unit scale
-        self.sprite_align = np.where(offset < 0, -1.0, 0.0)  # extends left of X when offset < 0
+        width, height = self.kind_size[:, kind]
+        # left x and top y relative to the segment's projected point, width and height, all per
+        # unit of scale; a sprite extends left of its point when its offset is negative
+        self.sprite_box = np.stack((offset * ROAD_WIDTH * self.width / 2
+                                    - width * (offset < 0), -height, width, height))
         rank = np.arange(m) - track.sprite_start[segment]
         self.sprite_order = SPRITE_SLOT + again(rank)
 
     # --- passes ---
     def _background(self, player, player_y, rows, out):
-        """Sky, hills and trees (spec A8 "Background") on the first `rows` rows of `out`."""
-        for layer, ((pixels, opaque, speed), rotation) in enumerate(zip(
-                self.layers, (player.sky_offset, player.hill_offset, player.tree_offset))):
-            shift = int(math.floor(self.resolution * speed * player_y + 0.5))
-            start = int(math.floor(2 * self.width * rotation)) % (2 * self.width)
+        """Sky, hills and trees (spec A8 "Background") on the first `rows` rows of `out`. The
+        layers move only on curves and hills, so the last composite is kept and reused."""
+        strip, lift = 2 * self.width, self.resolution
+        placement = (math.floor(lift * SKY_SPEED * player_y + 0.5),
+                     math.floor(strip * player.sky_offset) % strip,
+                     math.floor(lift * HILL_SPEED * player_y + 0.5),
+                     math.floor(strip * player.hill_offset) % strip,
+                     math.floor(lift * TREE_SPEED * player_y + 0.5),
+                     math.floor(strip * player.tree_offset) % strip)
+        if placement != self.background_placement:
+            self._composite_background(placement, self.background)
+            self.background_placement = placement
+        out[:rows] = self.background[:rows]
+
+    def _composite_background(self, placement, out):
+        """The three layers at their vertical shift and first column (placement: both of each
+        layer in turn) on all of `out`."""
+        rows = self.height
+        for layer, (pixels, opaque) in enumerate(self.layers):
+            shift, start = placement[2 * layer:2 * layer + 2]
             lo, hi = min(max(shift, 0), rows), min(max(self.height + shift, 0), rows)
             window = (slice(lo - shift, hi - shift), slice(start, start + self.width))
             if layer == 0:  # the opaque sky; the canvas colour shows where it does not reach
@@ -447,42 +472,47 @@ class Renderer:
         n = 0 never gets its sprites or cars drawn (spec A12.5)."""
         rows = slice(self.sprite_start[proj.base + 1], self.sprite_start[proj.base + DRAW_DISTANCE])
         n_sprites = rows.stop - rows.start
-        cars = None
+        n_cars = 0
         if traffic is not None and len(traffic.z):
-            n = (traffic.z // SEGMENT_LENGTH).astype(np.int64) - proj.base
-            n %= self.road.n_segments
-            cars = np.flatnonzero((n >= 1) & (n < DRAW_DISTANCE))
-            car_n = n[cars]
-        total = n_sprites + (len(cars) if cars is not None else 0)
+            # (segment - base - 1) mod N is below D - 1 exactly for n = 1..D-1
+            after = traffic.z // SEGMENT_LENGTH
+            after -= proj.base + 1
+            after %= self.road.n_segments
+            cars = np.flatnonzero(after < DRAW_DISTANCE - 1)
+            n_cars = len(cars)
+        total = n_sprites + n_cars
         if not total:
             return None
         geometry = np.empty((5, total))
-        kind = np.empty(total, dtype=np.int64)
+        box = geometry[:4]
         n = np.empty(total, dtype=np.int64)
         order = np.empty(total, dtype=np.int64)
-        x, y, size = geometry[0], geometry[1], geometry[2:4]
         if n_sprites:
             part = slice(0, n_sprites)
             n[part] = sprite_n = self.sprite_segment[rows] - proj.base
             scale, near_x, near_y = proj.screen[:3, 0].take(sprite_n, axis=1)  # at p1
-            np.multiply(self.sprite_size[:, rows], scale, out=size[:, part])
-            np.add(near_x, scale * self.sprite_shift[rows], out=x[part])
-            x[part] += size[0, part] * self.sprite_align[rows]
-            np.subtract(near_y, size[1, part], out=y[part])
-            kind[part] = self.sprite_kind[rows]
+            np.multiply(self.sprite_box[:, rows], scale, out=box[:, part])
+            box[0, part] += near_x
+            box[1, part] += near_y
+            kind = self.sprite_kind[rows]
             order[part] = self.sprite_order[rows]
-        if n_sprites < total:
+        if n_cars:
             part = slice(n_sprites, total)
-            n[part] = car_n
-            percent = (traffic.z[cars] % SEGMENT_LENGTH) / SEGMENT_LENGTH
-            kind[part] = car_kind = traffic.kind[cars]
+            n[part] = car_n = after.take(cars).astype(np.int64) + 1
+            car_kind = traffic.kind.take(cars)
+            kind = np.concatenate((kind, car_kind)) if n_sprites else car_kind.astype(np.int64)
             near, far = proj.screen[:3].take(car_n, axis=2).transpose(1, 0, 2)
-            scale, car_x, car_y = near + (far - near) * percent
-            np.multiply(self.kind_size.take(car_kind, axis=1), scale, out=size[:, part])
-            car_x += scale * traffic.offset[cars] * (ROAD_WIDTH * self.width / 2)
-            np.subtract(car_x, size[0, part] / 2, out=x[part])
-            np.subtract(car_y, size[1, part], out=y[part])
-            order[part] = CAR_SLOT + cars
+            percent = traffic.z.take(cars) % SEGMENT_LENGTH
+            percent /= SEGMENT_LENGTH
+            far -= near
+            far *= percent
+            scale, car_x, car_y = far + near  # interpolated between p1 and p2
+            car_box = self.car_box.take(car_kind, axis=1)
+            car_box[0] += traffic.offset.take(cars) * (ROAD_WIDTH * self.width / 2)
+            np.multiply(car_box, scale, out=box[:, part])
+            box[0, part] += car_x
+            box[1, part] += car_y
+            np.add(cars, CAR_SLOT, out=order[part])
         geometry[4] = segment_clip(drawn, drawn_maxy, self.height, n)
         order += (DRAW_DISTANCE - n) * SEGMENT_SLOTS
         return kind, geometry, order
@@ -507,9 +537,9 @@ class Renderer:
         if kind not in self.player_cache:
             w, h = self.kind_size[:, kind] * PLAYER_SCALE
             rows = math.ceil(h - 0.5)
-            _, pixel, source = self._sample(np.array([kind]), np.array([[(self.width - w) / 2],
-                                                                        [0.0]]),
-                                            np.array([[w], [h]]), np.array([np.inf]), rows)
+            _, key = self._sample(np.array([kind]), np.array([[(self.width - w) / 2], [0.0]]),
+                                  np.array([[w], [h]]), np.array([np.inf]), rows)
+            pixel, source = key >> 32, key & SOURCE_MASK
             opaque = self.atlas.opaque[source]
             row_start = np.searchsorted(pixel[opaque] // self.width, np.arange(rows + 1))
             self.player_cache[kind] = (pixel[opaque], source[opaque], row_start.tolist(), rows)
@@ -524,7 +554,8 @@ class Renderer:
         """Nearest-neighbour sampling of instances: origin (2, I) left x and top y, size (2, I)
         width and height, clip (I,) bottom clip row, on the first `screen_rows` rows of the
         screen; a pixel is covered when its centre is inside. Returns (pixels per instance,
-        pixel index, atlas index) of every covered pixel, grouped by instance in order."""
+        key) with key = pixel index << 32 | atlas index for every covered pixel, grouped by
+        instance in order (one packed array halves the gathers of the pixel expansion)."""
         atlas = self.atlas
         first = np.ceil(origin - 0.5)
         np.maximum(first, 0, out=first)
@@ -534,13 +565,14 @@ class Renderer:
         np.ceil(end, out=end)
         np.minimum(end, self.screen_limit if screen_rows == self.height else
                    np.array([[self.width], [screen_rows]]), out=end)
+        end -= first  # covered columns, covered rows (whole numbers)
+        np.maximum(end, 0, out=end)
+        count = end.astype(np.int64)
         first = first.astype(np.int64)
-        count = end.astype(np.int64) - first  # (2, I) covered columns, covered rows
-        np.maximum(count, 0, out=count)
         # mip level: the smallest reduction still at least as wide as the drawn sprite
         level = np.log2(np.maximum(atlas.source_w[kind] / size[0], 1.0)).astype(np.int64)
         np.minimum(level, atlas.max_level[kind], out=level)
-        level = kind * atlas.depth + level
+        level += kind * atlas.depth
         level_size = atlas.size.take(level, axis=1)  # (2, I) width, height of the sampled bitmap
         # every covered column then every covered row, with its source column / source row;
         # the scale is separable, so a pixel's source is its source row start + source column
@@ -549,46 +581,52 @@ class Renderer:
         sampled = sampled.astype(np.int64)
         np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
         n_instances, n_columns = len(kind), int(count[0].sum())
+        column_key = value[:n_columns] << 32
+        column_key += sampled[:n_columns]
         row_of = of[n_columns:] - n_instances
-        row_pixel = value[n_columns:] * self.width
-        row_source = atlas.base[level].take(row_of) + sampled[n_columns:] * level_size[0].take(row_of)
+        row_key = value[n_columns:] * (self.width << 32)
+        row_key += atlas.base.take(level).take(row_of)
+        row_key += sampled[n_columns:] * level_size[0].take(row_of)
         # pixels: each covered row of an instance times that instance's covered columns
         per_row = count[0].take(row_of)
-        pixel_row = np.repeat(np.arange(len(row_of)), per_row)
-        first_col = np.cumsum(count[0]) - count[0]
-        pixel_col = np.arange(len(pixel_row)) - np.repeat(
-            np.cumsum(per_row) - per_row - first_col.take(row_of), per_row)
-        pixel = row_pixel.take(pixel_row) + value.take(pixel_col)  # columns come first in value
-        source = row_source.take(pixel_row) + sampled.take(pixel_col)
-        return count[0] * count[1], pixel, source
+        pixels = count[0] * count[1]
+        first_column = np.cumsum(count[0]) - count[0]
+        row_start = np.cumsum(per_row) - per_row
+        column = np.arange(int(pixels.sum())) - np.repeat(row_start - first_column.take(row_of),
+                                                          per_row)
+        key = np.repeat(row_key, per_row)
+        key += column_key.take(column)
+        return pixels, key
 
     def _sprites(self, instances, player_pixels, out):
         """Draw sprites, cars and the player: where several cover a pixel, the one the game
         paints last (its priority is highest) wins. Alpha is binary, so this is exactly
         painting back to front."""
         flat = out.reshape(-1)
+        colour = self.atlas.colour
         priority, player_pixel, player_source = player_pixels
         if instances is None:
-            flat[player_pixel] = self.atlas.colour[player_source]
+            flat[player_pixel] = colour.take(player_source)
             return
         kind, geometry, order = instances
         keep = np.argsort(order, kind="stable")  # drawing order
         geometry = geometry.take(keep, axis=1)
-        count, pixel, source = self._sample(kind[keep], geometry[:2], geometry[2:4], geometry[4],
-                                            self.height)
+        count, key = self._sample(kind.take(keep), geometry[:2], geometry[2:4], geometry[4],
+                                  self.height)
         # the player goes between the instances drawn before and after it
-        first_after = count[:np.searchsorted(order[keep], priority)].sum()
-        player_last = first_after == len(pixel)  # the usual case: nothing nearer covers a pixel
+        first_after = count[:np.searchsorted(order.take(keep), priority)].sum()
+        player_last = first_after == len(key)  # the usual case: nothing nearer covers a pixel
         if not player_last:
-            pixel = np.concatenate([pixel[:first_after], player_pixel, pixel[first_after:]])
-            source = np.concatenate([source[:first_after], player_source, source[first_after:]])
-        opaque = np.flatnonzero(self.atlas.opaque[source])
-        winner = np.full(self.height * self.width, -1, dtype=np.int64)
-        np.maximum.at(winner, pixel[opaque], opaque)
+            key = np.concatenate([key[:first_after], player_pixel << 32 | player_source,
+                                  key[first_after:]])
+        key = key.take(np.flatnonzero(self.atlas.opaque.take(key & SOURCE_MASK)))
+        winner = self.winner
+        winner.fill(-1)
+        np.maximum.at(winner, key >> 32, np.arange(len(key)))
         painted = np.flatnonzero(winner >= 0)
-        flat[painted] = self.atlas.colour[source[winner[painted]]]
+        flat[painted] = colour.take(key.take(winner.take(painted)) & SOURCE_MASK)
         if player_last:
-            flat[player_pixel] = self.atlas.colour[player_source]
+            flat[player_pixel] = colour.take(player_source)
 
     def _hud(self, player, out):
         image = Image.fromarray(out)
