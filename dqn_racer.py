@@ -265,7 +265,7 @@ class UniformReplay:
         return min(self.num_added, self.capacity)
 
     def add(self, frame, action, reward, terminated, episode_start):
-        """Store the frame reached by `action` (or, with episode_start, an episode's first frame)."""
+        """Store the frame reached by `action` (with episode_start: an episode's first frame)."""
         slot = self.num_added % self.capacity
         self.frames[slot] = frame
         self.actions[slot], self.rewards[slot] = action, reward
@@ -604,8 +604,8 @@ def network_config(args):
 
 def save_weights(path, q_net, args, step):
     """A small checkpoint for evaluation: the weights plus the config the network was built for."""
-    checkpoint = {"model": q_net.state_dict(),
-                  "config": {**network_config(args), "step": step, "args": dataclasses.asdict(args)}}
+    config = {**network_config(args), "step": step, "args": dataclasses.asdict(args)}
+    checkpoint = {"model": q_net.state_dict(), "config": config}
     atomic_write(path, lambda f: torch.save(checkpoint, f))
 
 
@@ -849,7 +849,8 @@ def train(args):
                     if run.episode_losses else "",
                     "epsilon": round(epsilon, 6), "turns_completed": run.info["turns_completed"],
                     "laps": run.info["lap"],
-                    "steps_per_second": round((run.step - last_clock[1]) / (now - last_clock[0]), 1),
+                    "steps_per_second": round((run.step - last_clock[1])
+                                              / (now - last_clock[0]), 1),
                 }
                 last_clock = (now, run.step)
                 metrics.writerow([row[name] for name in METRICS])

@@ -7,7 +7,9 @@ For uniform and prioritized replay, in the same process:
         one learn() on a fixed minibatch every --train-frequency steps (no env, no replay).
 The ratio loop / bare is the share of the bound the loop reaches (goal: >= 0.9). Each loop run is
 paired with a bare run just before it, because on a shared machine the speed drifts; the ratio of
-steps per CPU second of this process is printed too, as it is less disturbed by other programs.
+steps per CPU second of this process is printed too, as it is less disturbed by other programs,
+and so is the share of the loop's own time spent inside its network calls (q_values and learn),
+measured in the same run: the least disturbed estimate of the same ratio.
 
     python bench/bench_train.py                    # defaults: the script's default network
     python bench/bench_train.py --steps 4000 --repeats 3
@@ -52,9 +54,28 @@ def bare_steps_per_second(args, steps):
 
 
 def loop_steps_per_second(args):
-    with tempfile.TemporaryDirectory() as runs_dir:
-        summary = dqn_racer.train(dqn_racer.Args(**{**vars(args), "runs_dir": runs_dir}))
-    return summary["learning_steps_per_second"], summary["learning_steps_per_cpu_second"]
+    """(steps per wall second, per CPU second, share of the time inside the network calls)."""
+    inside = [0.0]
+
+    def timed(function):
+        def wrapper(*a, **kw):
+            start = time.perf_counter()
+            result = function(*a, **kw)
+            inside[0] += time.perf_counter() - start
+            return result
+        return wrapper
+
+    original = dqn_racer.q_values, dqn_racer.learn
+    dqn_racer.q_values, dqn_racer.learn = map(timed, original)  # train() looks them up here
+    try:
+        with tempfile.TemporaryDirectory() as runs_dir:
+            summary = dqn_racer.train(dqn_racer.Args(**{**vars(args), "runs_dir": runs_dir}))
+    finally:
+        dqn_racer.q_values, dqn_racer.learn = original
+    learning_steps = summary["step"] - args.learning_starts
+    learning_seconds = learning_steps / summary["learning_steps_per_second"]
+    return (summary["learning_steps_per_second"], summary["learning_steps_per_cpu_second"],
+            inside[0] / learning_seconds)
 
 
 def main():
@@ -77,11 +98,11 @@ def main():
         dqn_racer.seed_everything(args.seed, torch.device("cpu"), args.threads)
         for repeat in range(cli.repeats):
             bare, bare_cpu = bare_steps_per_second(args, cli.steps)
-            loop, loop_cpu = loop_steps_per_second(args)
+            loop, loop_cpu, network_share = loop_steps_per_second(args)
             print(f"{name:12s} run {repeat}: loop {loop:6.1f} steps/s, bare network bound "
                   f"{bare:6.1f} steps/s, ratio {loop / bare:.3f} | per CPU second: loop "
-                  f"{loop_cpu:6.1f}, bare {bare_cpu:6.1f}, ratio {loop_cpu / bare_cpu:.3f}",
-                  flush=True)
+                  f"{loop_cpu:6.1f}, bare {bare_cpu:6.1f}, ratio {loop_cpu / bare_cpu:.3f} | "
+                  f"network calls {network_share:.1%} of the loop's time", flush=True)
 
 
 if __name__ == "__main__":
