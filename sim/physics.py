@@ -100,7 +100,7 @@ class _TrafficPlan:
         n = track.n_segments
         steps = PLAN_STEPS
         if previous is not None and previous.dt == dt:  # car speeds never change
-            self.dz, self.wrap_from, self.reach = previous.dz, previous.wrap_from, previous.reach
+            self.dz, self.wrap_from = previous.dz, previous.wrap_from
             player_margin, car_margin = previous.margins
         else:
             self.dz = traffic.speed * dt
@@ -109,7 +109,6 @@ class _TrafficPlan:
             player_margin = math.ceil(steps * (1 + top)) + 2
             car_margin = math.ceil(steps * spread) + 2
             self.wrap_from = track.n_segments - 2 - steps * top  # cars beyond may wrap
-            self.reach = math.ceil(top)  # segments a car can enter in one update
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
         # (few whole-array operations: they dominate the cost of a plan)
@@ -157,6 +156,10 @@ class _TrafficPlan:
         self.offsets = traffic.offset[self.index].tolist()
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
+        # their z and segment as Python floats, moved by update_cars with the same float
+        # operations as the array (cheaper than reading them back from it every update)
+        self.zs = z[self.index].tolist()
+        self.segs = (z[self.index] // SEGMENT_LENGTH).tolist()
         self.dt = dt
         self.dz_list = self.dz[self.index].tolist()
         self.steps_left = steps
@@ -215,10 +218,7 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     plan.steps_left -= 1
     n = track.n_segments
     length = track.length
-    offsets, speeds, widths = plan.offsets, plan.speeds, plan.widths
-    involved_z = traffic.z[plan.index]
-    zs = involved_z.tolist()
-    segs = (involved_z // SEGMENT_LENGTH).tolist()  # whole-number floats
+    offsets, speeds, widths, zs, segs = plan.offsets, plan.speeds, plan.widths, plan.zs, plan.segs
     moved = []
     lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
     window_end, behind_from = DRAW_DISTANCE + AI_LOOKAHEAD, n - AI_BEHIND
@@ -255,15 +255,16 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     for car in plan.may_wrap:  # the few cars near the end of the track
         if traffic.z[car] >= length:
             traffic.z[car] -= length
-    cars_here = []
-    for k in plan.close:
-        if (player_segment - segs[k]) % n > plan.reach:  # too far behind to get there
-            continue
-        z = zs[k] + plan.dz_list[k]  # the same float operations as the numpy update
+    for k, dz in enumerate(plan.dz_list):  # the involved cars' z and segment after the move
+        z = zs[k] + dz
         if z >= length:
             z -= length
-        if int(z // SEGMENT_LENGTH) == player_segment:
-            cars_here.append((z, offsets[k], speeds[k], widths[k]))
+        zs[k] = z
+        segs[k] = z // SEGMENT_LENGTH
+    cars_here = []
+    for k in plan.close:
+        if segs[k] == player_segment:
+            cars_here.append((zs[k], offsets[k], speeds[k], widths[k]))
     return cars_here
 
 
