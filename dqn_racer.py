@@ -60,7 +60,7 @@ class Args:
     """
 
     # run
-    run_name: str = arg("", "name of the run folder runs/<name> (default: racer_s<seed>_<time>)")
+    run_name: str = arg("", "name of the run folder runs/<name>; empty: racer_s<seed>_<time>")
     runs_dir: str = arg("runs", "folder that holds the runs")
     seed: int = arg(1, "seed of the agent, the network and the env (same seed -> same run on CPU)")
     device: str = arg("auto", "torch device: auto (cuda if available), cpu or cuda",
@@ -115,8 +115,8 @@ class Args:
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)")
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay")
     rms_momentum: float = arg(0.95, "RMSProp momentum")
-    rms_eps: float = arg(0.01, "RMSProp epsilon (torch adds it outside the sqrt, TensorFlow "
-                         "inside: 0.01 here is a larger damping than the paper's)")
+    rms_eps: float = arg(0.01, "RMSProp epsilon, the original's 0.01 (torch adds it outside "
+                         "the sqrt, TensorFlow inside: see make_optimizer)")
     max_grad_norm: float = arg(0.0, "clip the gradient norm to this (0: no clipping)")
     best_window: int = arg(10, "best.pt: best mean episode reward over this many episodes")
     # evaluation
@@ -543,8 +543,10 @@ def learn(q_net, target_net, optimizer, batch, args, device):
 def make_optimizer(args, params):
     """RMSProp as in the paper (lr 1e-4, decay 0.95, momentum 0.95, eps 0.01), or Adam/Adagrad.
 
-    torch's RMSprop divides by sqrt(mean square) + eps, TensorFlow's by sqrt(mean square + eps):
-    the same eps = 0.01 damps small gradients more in torch.
+    torch's RMSprop divides by sqrt(mean square) + eps, TensorFlow's (the paper's) by
+    sqrt(mean square + eps). With eps = 0.01 the denominator is at least 0.01 in torch but at
+    least 0.1 in TensorFlow, so where gradients are small torch takes up to 10x larger steps;
+    --rms-eps 0.1 comes close to TensorFlow's damping.
     """
     if args.optimizer == "rmsprop":
         return torch.optim.RMSprop(params, lr=args.learning_rate, alpha=args.rms_alpha,
