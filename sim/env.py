@@ -193,7 +193,8 @@ class RacerEnv(gym.Env):
         return self._observation(), self._info(self._telemetry)
 
     def step(self, action):
-        if not self.action_space.contains(action):
+        if not (type(action) is int and 0 <= action < self.action_space.n  # the usual case
+                or self.action_space.contains(action)):
             raise ValueError(f"action {action!r} is not in the action space {self.action_space}")
         obs, reward, terminated, info = self._play(self.action_keys[int(action)])
         self.steps += 1
