@@ -584,7 +584,8 @@ def seed_everything(seed, device, threads):
     torch.manual_seed(seed)
     if device.type == "cuda":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(True)
+    # CPU runs are exact; on CUDA an op without a deterministic kernel only warns
+    torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
     # On a 2-core laptop the env and the network take turns, so torch may use every core.
     torch.set_num_threads(threads or os.cpu_count() or 1)
 
@@ -775,6 +776,20 @@ def open_metrics(run_dir, keep_rows):
     return f, writer
 
 
+def episode_row(run, epsilon, steps_per_second):
+    """The metrics.csv row of the episode that just ended (loss and mean Q: averages over the
+    episode's updates, empty before learning starts)."""
+    def mean(values):
+        return round(float(np.mean(values)), 6) if values else ""
+
+    return {"step": run.step, "episode": run.episode,
+            "episode_reward": round(run.episode_reward, 6),
+            "rolling_reward": mean(run.rolling), "mean_q": mean(run.episode_qs),
+            "loss": mean(run.episode_losses), "epsilon": round(epsilon, 6),
+            "turns_completed": run.info["turns_completed"], "laps": run.info["lap"],
+            "steps_per_second": round(steps_per_second, 1)}
+
+
 def train(args):
     """The DQN training loop (Mnih et al. 2015, Algorithm 1) with the options of the paper."""
     args, run_dir = open_run_dir(args)
@@ -842,18 +857,7 @@ def train(args):
 
             if terminated or truncated:
                 now = time.perf_counter()
-                row = {
-                    "step": run.step, "episode": run.episode,
-                    "episode_reward": round(run.episode_reward, 6),
-                    "rolling_reward": round(float(np.mean(run.rolling)), 6),
-                    "mean_q": round(float(np.mean(run.episode_qs)), 6) if run.episode_qs else "",
-                    "loss": round(float(np.mean(run.episode_losses)), 6)
-                    if run.episode_losses else "",
-                    "epsilon": round(epsilon, 6), "turns_completed": run.info["turns_completed"],
-                    "laps": run.info["lap"],
-                    "steps_per_second": round((run.step - last_clock[1])
-                                              / (now - last_clock[0]), 1),
-                }
+                row = episode_row(run, epsilon, (run.step - last_clock[1]) / (now - last_clock[0]))
                 last_clock = (now, run.step)
                 metrics.writerow([row[name] for name in METRICS])
                 metrics_file.flush()
