@@ -427,9 +427,9 @@ class Renderer:
         self.sprite_order = SPRITE_SLOT + again(rank)
 
     # --- passes ---
-    def _background(self, player, player_y, rows, out):
-        """Sky, hills and trees (spec A8 "Background") on the first `rows` rows of `out`. The
-        layers move only on curves and hills, so the last composite is kept and reused."""
+    def _background(self, player, player_y, out):
+        """Sky, hills and trees (spec A8 "Background") on all of `out`. The layers move only
+        on curves and hills, so the last composite is kept and reused."""
         strip, lift = 2 * self.width, self.resolution
         placement = (math.floor(lift * SKY_SPEED * player_y + 0.5),
                      math.floor(strip * player.sky_offset) % strip,
@@ -440,7 +440,7 @@ class Renderer:
         if placement != self.background_placement:
             self._composite_background(placement, self.background)
             self.background_placement = placement
-        out[:rows] = self.background[:rows]
+        out[:] = self.background
 
     def _composite_background(self, placement, out):
         """The three layers at their vertical shift and first column (placement: both of each
@@ -645,9 +645,7 @@ class Renderer:
         proj = project(self.road, player.position, player.x, self.width, self.height)
         drawn, drawn_maxy, row_owner = visible_segments(proj, self.height)
         pixels = self.frame_pixels
-        background_rows = np.flatnonzero(row_owner < 0)
-        if len(background_rows):
-            self._background(player, proj.player_y, background_rows[-1] + 1, pixels)
+        self._background(player, proj.player_y, pixels)  # road rows are painted over whole
         self._road(proj, row_owner, pixels)
         self._sprites(self._instances(proj, drawn, drawn_maxy, traffic),
                       self._player_pixels(proj, player), pixels)
