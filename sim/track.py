@@ -19,7 +19,9 @@ Deviations from JavaScript Racer:
   last segment of a short track are skipped (the game only ever places them on v4).
 - "easy" and random tracks (`random_track`) are new, built from the same section builders.
 """
-from dataclasses import dataclass, field, replace
+import copy
+from dataclasses import dataclass, field
+import functools
 import math
 
 import numpy as np
@@ -326,8 +328,10 @@ def with_sprites(track, rng):
     order = np.argsort(segs, kind="stable")  # keep placement order within a segment
     sprite_start = np.zeros(track.n_segments + 1, dtype=np.int64)
     np.cumsum(np.bincount(segs, minlength=track.n_segments), out=sprite_start[1:])
-    return replace(track, sprite_start=sprite_start, sprite_kind=kinds[order],
-                   sprite_offset=offsets[order])
+    placed = copy.copy(track)  # shares the road arrays (and curve_list: no re-conversion)
+    placed.sprite_start, placed.sprite_kind, placed.sprite_offset = (sprite_start, kinds[order],
+                                                                     offsets[order])
+    return placed
 
 
 def random_track(seed, hills=False, min_segments=3000):
@@ -373,54 +377,77 @@ def js_random_choice(options, u):
     return np.asarray(options)[js_random_int(0, len(options) - 1, u)]
 
 
+@functools.cache
+def _sprite_rules(n_segments):
+    """What v4's resetSprites places before any draw: the sprites' (segment, kind, offset)
+    arrays with the drawn entries still to fill, and where each drawn block starts."""
+    n = n_segments
+    palms = [10]
+    while palms[-1] + 4 + palms[-1] // 100 < 200:
+        palms.append(palms[-1] + 4 + palms[-1] // 100)
+    palms = np.array(palms)
+    columns = np.arange(250, 1000, 5)
+    plants = np.arange(200, n, 3)
+    groups = np.arange(1000, n - 50, 100)
+    billboards = [KIND["BILLBOARD" + name] for name in ("07", "06", "08", "09", "01", "02", "03",
+                                                        "04", "05")]
+    blocks = (  # (segment, kind, offset) in placement order; drawn entries filled per call
+        (np.arange(20, 181, 20), billboards, -1.0),
+        ([240, 240, n - 25, n - 25], [KIND["BILLBOARD07"], KIND["BILLBOARD06"]] * 2,
+         [-1.2, 1.2, -1.2, 1.2]),
+        (np.repeat(palms, 2), KIND["PALM_TREE"], 0.0),
+        (np.repeat(columns, 3), np.tile([KIND["COLUMN"], KIND["TREE1"], KIND["TREE2"]],
+                                        len(columns)), np.tile([1.1, 0.0, 0.0], len(columns))),
+        (plants, 0, 0.0),
+        (np.repeat(groups, 21), 0, 0.0),
+    )
+    segment, kind, offset = ([np.broadcast_to(np.asarray(block[i], dtype), np.shape(block[0]))
+                              for block in blocks]
+                             for i, dtype in ((0, np.int64), (1, np.int16), (2, np.float64)))
+    starts = np.cumsum([0] + [len(s) for s in segment]).tolist()
+    segment, kind, offset = (np.concatenate(a) for a in (segment, kind, offset))
+    for array in (segment, kind, offset):
+        array.flags.writeable = False
+    return segment, kind, offset, starts[2:], (palms, columns, plants, groups)
+
+
 def place_sprites(n_segments, rng):
     """v4's resetSprites as (segment, kind, offset) arrays, in the game's placement order.
 
     The uniforms come from `rng` in vectorised blocks (not in the game's draw order, which only
     matters for Math.random). Placements past the last segment (short tracks only) are dropped.
+    The placements that need no draw are built once per track length (_sprite_rules).
     """
-    n = n_segments
-    segs, kinds, offsets = [], [], []
+    fixed_segment, fixed_kind, fixed_offset, starts, (palms, columns, plants, groups) = \
+        _sprite_rules(n_segments)
+    segs, kinds, offsets = fixed_segment.copy(), fixed_kind.copy(), fixed_offset.copy()
+    palm, column, plant, group, end = starts
 
-    def add(segment, kind, offset):
-        segment = np.asarray(segment, dtype=np.int64)
-        segs.append(segment)
-        kinds.append(np.broadcast_to(np.asarray(kind, dtype=np.int16), segment.shape))
-        offsets.append(np.broadcast_to(np.asarray(offset, dtype=np.float64), segment.shape))
-
-    fixed = [KIND["BILLBOARD" + name] for name in ("07", "06", "08", "09", "01", "02", "03", "04", "05")]
-    add(np.arange(20, 181, 20), fixed, -1.0)
-    for segment in (240, n - 25):
-        add([segment, segment], [KIND["BILLBOARD07"], KIND["BILLBOARD06"]], [-1.2, 1.2])
-
-    palms = [10]
-    while palms[-1] + 4 + palms[-1] // 100 < 200:
-        palms.append(palms[-1] + 4 + palms[-1] // 100)
     u = rng.random((len(palms), 2))
-    add(np.repeat(palms, 2), KIND["PALM_TREE"],
-        np.column_stack((0.5 + 0.5 * u[:, 0], 1 + 2 * u[:, 1])).ravel())
+    offsets[palm:column:2] = 0.5 + 0.5 * u[:, 0]
+    offsets[palm + 1:column:2] = 1 + 2 * u[:, 1]
 
-    columns = np.arange(250, 1000, 5)
     u = rng.random((len(columns), 4))
-    add(np.column_stack((columns, columns + js_random_int(0, 5, u[:, 0]),
-                         columns + js_random_int(0, 5, u[:, 2]))).ravel(),
-        np.tile([KIND["COLUMN"], KIND["TREE1"], KIND["TREE2"]], len(columns)),
-        np.column_stack((np.full(len(columns), 1.1), -1 - 2 * u[:, 1], -1 - 2 * u[:, 3])).ravel())
+    segs[column + 1:plant:3] += js_random_int(0, 5, u[:, 0])
+    segs[column + 2:plant:3] += js_random_int(0, 5, u[:, 2])
+    offsets[column + 1:plant:3] = -1 - 2 * u[:, 1]
+    offsets[column + 2:plant:3] = -1 - 2 * u[:, 3]
 
-    plants = np.arange(200, n, 3)
     u = rng.random((len(plants), 3))
-    add(plants, js_random_choice(PLANTS, u[:, 0]),
-        js_random_choice((1, -1), u[:, 1]) * (2 + 5 * u[:, 2]))
+    kinds[plant:group] = js_random_choice(PLANTS, u[:, 0])
+    offsets[plant:group] = js_random_choice((1, -1), u[:, 1]) * (2 + 5 * u[:, 2])
 
-    groups = np.arange(1000, n - 50, 100)
     u = rng.random((len(groups), 21, 3))  # per group: one billboard, then 20 plants
     side = js_random_choice((1, -1), u[:, 0, 0])[:, None]
     kind = js_random_choice(PLANTS, u[:, :, 0])
     kind[:, 0] = js_random_choice(BILLBOARDS, u[:, 0, 1])
     offset = side * (1.5 + u[:, :, 1])
     offset[:, 0] = -side[:, 0]
-    add((groups[:, None] + js_random_int(0, 50, u[:, :, 2])).ravel(), kind.ravel(), offset.ravel())
+    segs[group:end] += js_random_int(0, 50, u[:, :, 2]).ravel()
+    kinds[group:end] = kind.ravel()
+    offsets[group:end] = offset.ravel()
 
-    segs, kinds, offsets = (np.concatenate(a) for a in (segs, kinds, offsets))
-    keep = (segs >= 0) & (segs < n)
+    if segs.max() < n_segments:  # the v4 track: every rule fits
+        return segs, kinds, offsets
+    keep = segs < n_segments
     return segs[keep], kinds[keep], offsets[keep]
