@@ -111,14 +111,15 @@ class _TrafficPlan:
             self.wrap_from = track.n_segments - 2 - steps * top  # cars beyond may wrap
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
-        # (few whole-array operations: they dominate the cost of a plan)
+        # (few whole-array operations: they dominate the cost of a plan; m.nonzero()[0] is
+        # np.flatnonzero without its Python wrapper)
         z = traffic.z
         lo = -AI_BEHIND - player_margin - car_margin
         hi = DRAW_DISTANCE + 2 * AI_LOOKAHEAD + player_margin + car_margin
-        pool = (np.flatnonzero((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
-                               < (hi - lo + 1) * SEGMENT_LENGTH) if hi - lo < n - 1
+        pool = ((((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
+                  < (hi - lo + 1) * SEGMENT_LENGTH).nonzero()[0]) if hi - lo < n - 1
                 else np.arange(len(z)))
-        self.may_wrap = np.flatnonzero(z >= self.wrap_from * SEGMENT_LENGTH).tolist()
+        self.may_wrap = (z >= self.wrap_from * SEGMENT_LENGTH).nonzero()[0].tolist()
         seg = (z[pool] // SEGMENT_LENGTH).astype(np.int64)
         ahead = (seg - player_segment) % n
         speed = traffic.speed[pool]
@@ -132,7 +133,7 @@ class _TrafficPlan:
         c = speed * (dt / SEGMENT_LENGTH)
         meets_player = _cyclic_within(-ahead, -1 - steps * (1 - c),
                                       AI_LOOKAHEAD + 1 + steps * (1 + c), n)
-        candidates = np.flatnonzero(window)
+        candidates = window.nonzero()[0]
         # blocks[k, j]: pool car j is slower than candidate k and can come within 1..19 segments
         # ahead of it: k closes a gap g by (c_k - c_j) per update, so g <= 21 + steps (c_k - c_j)
         closing = c[candidates, None] - c[None, :]
@@ -143,14 +144,14 @@ class _TrafficPlan:
         involved = close.copy()
         involved[candidates[steering]] = True
         involved |= blocks[steering].any(axis=0)
-        members = np.flatnonzero(involved)  # positions in pool, ascending = creation order
+        members = involved.nonzero()[0]  # positions in pool, ascending = creation order
         position = dict(zip(members.tolist(), range(len(members))))
         self.index = pool[members]
         self.cars = self.index.tolist()
         self.steering = [(position[k], []) for k in candidates[steering].tolist()]
         for row, j in zip(*(a.tolist() for a in np.nonzero(blocks[steering]))):
             self.steering[row][1].append(position[j])  # row-major: creation order per car
-        self.close = [position[k] for k in np.flatnonzero(close).tolist()]
+        self.close = [position[k] for k in close.nonzero()[0].tolist()]
         # the involved cars' constants and offsets as Python floats (offsets kept in step
         # with the array: only update_cars changes them)
         self.offsets = traffic.offset[self.index].tolist()

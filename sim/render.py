@@ -13,7 +13,9 @@ Here one frame is a handful of array operations instead:
    several cover a pixel, the one the game draws last (nearest) wins. Sprite alpha is binary,
    so this equals back-to-front painting.
 Screen rows/columns are covered when their pixel centre (i + 0.5) lies inside a shape, as on a
-canvas. The renderer draws straight at the requested size, 84x84 included.
+canvas. A frame costs per numpy call, not per pixel, so hot paths call array methods and ufuncs
+(a.repeat, m.nonzero()[0], np.add.accumulate) instead of np.repeat, np.flatnonzero, np.cumsum,
+whose Python wrappers add 1.5-3 us a call. The renderer draws straight at the requested size, 84x84 included.
 
 Deviations from the game, on purpose:
 - Sprite heights scale with the screen height (H * 2/3) where the game uses W/2: identical on
@@ -211,8 +213,8 @@ def project(road, position, player_x, width, height):
 def _spans(starts, counts):
     """For runs of consecutive integers starting at `starts` with lengths `counts` (> 0):
     (which run each element belongs to, the element's value), concatenated."""
-    run = np.repeat(np.arange(len(counts)), counts)
-    value = np.arange(len(run)) - np.repeat(np.cumsum(counts) - counts - starts, counts)
+    run = np.arange(len(counts)).repeat(counts)
+    value = np.arange(len(run)) - (np.add.accumulate(counts) - counts - starts).repeat(counts)
     return run, value
 
 
@@ -224,7 +226,7 @@ def visible_segments(proj, height):
     (height,) the n of the segment painted last on each row, -1 where only background shows.
     """
     top, bottom = proj.y[1], proj.y[0]
-    candidates = np.flatnonzero((proj.camera_z[0] > CAMERA_DEPTH) & (top < bottom))
+    candidates = ((proj.camera_z[0] > CAMERA_DEPTH) & (top < bottom)).nonzero()[0]
     # maxy only changes at a drawn segment and becomes its p1.screen.y (v4), which can rise
     # again past a crest, so this is a scan over the (few dozen) candidates, not a cummin.
     drawn, drawn_maxy = [], []
@@ -249,13 +251,13 @@ def segment_clip(drawn, drawn_maxy, height, n):
     """The game's segment.clip of segments n: maxy when the road pass came to them."""
     # clip of every n = 0..D-1: height up to the first drawn segment, then each drawn one's maxy
     ends = np.array([-1] + drawn + [DRAW_DISTANCE - 1])
-    by_n = np.repeat(np.array([height] + drawn_maxy, dtype=np.float64), np.diff(ends))
+    by_n = np.array([height] + drawn_maxy, dtype=np.float64).repeat(ends[1:] - ends[:-1])
     return by_n.take(n)
 
 
 def road_rows(proj, row_owner):
     """Per road row: (rows, n, centre, half_width) interpolated at the row's pixel centre."""
-    rows = np.flatnonzero(row_owner >= 0)
+    rows = (row_owner >= 0).nonzero()[0]
     n = row_owner[rows]
     x1, x2, y1, y2, w1, w2 = proj.screen[1:].reshape(6, -1).take(n, axis=1)
     t = (y1 - (rows + 0.5)) / (y1 - y2)  # 0 at the near edge, 1 at the far edge
@@ -463,7 +465,7 @@ class Renderer:
             return
         runs = road_runs(centre, half_width, self.width)
         colours = RUN_COLOURS[n, self.road.color[proj.base + n]]
-        out[rows] = np.repeat(colours.ravel(), runs.ravel()).reshape(len(rows), self.width)
+        out[rows] = colours.ravel().repeat(runs.ravel()).reshape(len(rows), self.width)
 
     def _instances(self, proj, drawn, drawn_maxy, traffic):
         """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, geometry
@@ -478,7 +480,7 @@ class Renderer:
             after = traffic.z // SEGMENT_LENGTH
             after -= proj.base + 1
             after %= self.road.n_segments
-            cars = np.flatnonzero(after < DRAW_DISTANCE - 1)
+            cars = (after < DRAW_DISTANCE - 1).nonzero()[0]
             n_cars = len(cars)
         total = n_sprites + n_cars
         if not total:
@@ -580,7 +582,7 @@ class Renderer:
         sampled = ((value + 0.5 - origin.ravel()[of]) * (level_size / size).ravel()[of])
         sampled = sampled.astype(np.int64)
         np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
-        n_instances, n_columns = len(kind), int(count[0].sum())
+        n_instances, n_columns = len(kind), int(np.add.reduce(count[0]))
         column_key = value[:n_columns] << 32
         column_key += sampled[:n_columns]
         row_of = of[n_columns:] - n_instances
@@ -590,11 +592,11 @@ class Renderer:
         # pixels: each covered row of an instance times that instance's covered columns
         per_row = count[0].take(row_of)
         pixels = count[0] * count[1]
-        first_column = np.cumsum(count[0]) - count[0]
-        row_start = np.cumsum(per_row) - per_row
-        column = np.arange(int(pixels.sum())) - np.repeat(row_start - first_column.take(row_of),
-                                                          per_row)
-        key = np.repeat(row_key, per_row)
+        first_column = np.add.accumulate(count[0]) - count[0]
+        row_start = np.add.accumulate(per_row) - per_row
+        column = (np.arange(int(np.add.reduce(pixels)))
+                  - (row_start - first_column.take(row_of)).repeat(per_row))
+        key = row_key.repeat(per_row)
         key += column_key.take(column)
         return pixels, key
 
@@ -609,7 +611,7 @@ class Renderer:
             flat[player_pixel] = colour.take(player_source)
             return
         kind, geometry, order = instances
-        keep = np.argsort(order, kind="stable")  # drawing order
+        keep = order.argsort(kind="stable")  # drawing order
         geometry = geometry.take(keep, axis=1)
         count, key = self._sample(kind.take(keep), geometry[:2], geometry[2:4], geometry[4],
                                   self.height)
@@ -619,11 +621,11 @@ class Renderer:
         if not player_last:
             key = np.concatenate([key[:first_after], player_pixel << 32 | player_source,
                                   key[first_after:]])
-        key = key.take(np.flatnonzero(self.atlas.opaque.take(key & SOURCE_MASK)))
+        key = key.take(self.atlas.opaque.take(key & SOURCE_MASK).nonzero()[0])
         winner = self.winner
         winner.fill(-1)
         np.maximum.at(winner, key >> 32, np.arange(len(key)))
-        painted = np.flatnonzero(winner >= 0)
+        painted = (winner >= 0).nonzero()[0]
         flat[painted] = colour.take(key.take(winner.take(painted)) & SOURCE_MASK)
         if player_last:
             flat[player_pixel] = colour.take(player_source)
