@@ -139,17 +139,17 @@ class _TrafficPlan:
         closing = c[candidates, None] - c[None, :]
         blocks = (closing > 0) & ((seg[None, :] - seg[candidates, None]) % n
                                   <= AI_LOOKAHEAD + 1 + steps * closing)
-        steering = (blocks.any(axis=1) | meets_player[candidates]
+        steering = (np.logical_or.reduce(blocks, axis=1) | meets_player[candidates]
                     | (np.abs(traffic.offset[pool[candidates]]) > 0.9))
         involved = close.copy()
         involved[candidates[steering]] = True
-        involved |= blocks[steering].any(axis=0)
+        involved |= np.logical_or.reduce(blocks[steering], axis=0)
         members = involved.nonzero()[0]  # positions in pool, ascending = creation order
         position = dict(zip(members.tolist(), range(len(members))))
         self.index = pool[members]
         self.cars = self.index.tolist()
         self.steering = [(position[k], []) for k in candidates[steering].tolist()]
-        for row, j in zip(*(a.tolist() for a in np.nonzero(blocks[steering]))):
+        for row, j in zip(*(a.tolist() for a in blocks[steering].nonzero())):
             self.steering[row][1].append(position[j])  # row-major: creation order per car
         self.close = [position[k] for k in close.nonzero()[0].tolist()]
         # the involved cars' constants and offsets as Python floats (offsets kept in step

@@ -67,6 +67,9 @@ FOG_FACTOR = np.exp(-FOG_DENSITY * (N_AHEAD / DRAW_DISTANCE) ** 2)  # exponentia
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 PLAYER_SCALE = CAMERA_DEPTH / PLAYER_Z
 KIND = {name: i for i, name in enumerate(SPRITE_NAMES)}
+# the player's sprite by [uphill][turning left, straight, right]
+PLAYER_KINDS = tuple(tuple(KIND[f"PLAYER_{'UPHILL_' if uphill else ''}{turn}"]
+                           for turn in ("LEFT", "STRAIGHT", "RIGHT")) for uphill in (False, True))
 # draw-order slots inside one segment: cars, then roadside sprites, then the player (spec A8.6)
 CAR_SLOT, SPRITE_SLOT, PLAYER_SLOT = 0, 1 << 20, 1 << 21
 SEGMENT_SLOTS = 1 << 22
@@ -118,6 +121,7 @@ class RoadArrays:
         self.world_y = np.stack((track.y1[wrap], track.y2[wrap]))
         self.world_z = np.stack((wrap * float(SEGMENT_LENGTH), (wrap + 1) * float(SEGMENT_LENGTH)))
         self.color = track.color[wrap].astype(np.int64)
+        self.uphill = (track.y2 > track.y1)[wrap].tolist()  # read once a frame: a plain list
 
 
 @dataclass
@@ -520,20 +524,20 @@ class Renderer:
         return kind, geometry, order
 
     def _player_pose(self, proj, player):
+        """The player's sprite kind: turning while moving, uphill when its segment climbs."""
         steer = player.steer * player.speed
-        segment = self.road.segment[proj.base + proj.player_n]
-        uphill = self.road.y2[segment] > self.road.y1[segment]
-        turn = "LEFT" if steer < 0 else "RIGHT" if steer > 0 else "STRAIGHT"
-        return f"PLAYER_UPHILL_{turn}" if uphill else f"PLAYER_{turn}"
+        turn = 0 if steer < 0 else 2 if steer > 0 else 1
+        return PLAYER_KINDS[self.road.uphill[proj.base + proj.player_n]][turn]
 
     def _player_pixels(self, proj, player):
         """Spec A8.7: the player's sprite centred at W/2, standing on the road height under the
         player (always the bottom row: the camera rides CAMERA_HEIGHT above it), bounced.
         Returns (priority, pixel, source) of its opaque pixels, from a per-pose cache: the
         size never changes, so only the (rounded) row it starts on moves."""
-        kind = KIND[self._player_pose(proj, player)]
+        kind = self._player_pose(proj, player)
         n, p = proj.player_n, proj.player_percent
-        camera_y = proj.camera_y[0, n] + (proj.camera_y[1, n] - proj.camera_y[0, n]) * p
+        near, far = proj.camera_y[:, n].tolist()
+        camera_y = near + (far - near) * p
         bottom = self.height / 2 - PLAYER_SCALE * camera_y * self.height / 2
         bottom += player.bounce * self.resolution
         if kind not in self.player_cache:
@@ -616,7 +620,7 @@ class Renderer:
         count, key = self._sample(kind.take(keep), geometry[:2], geometry[2:4], geometry[4],
                                   self.height)
         # the player goes between the instances drawn before and after it
-        first_after = count[:np.searchsorted(order.take(keep), priority)].sum()
+        first_after = np.add.reduce(count[:order.take(keep).searchsorted(priority)])
         player_last = first_after == len(key)  # the usual case: nothing nearer covers a pixel
         if not player_last:
             key = np.concatenate([key[:first_after], player_pixel << 32 | player_source,
