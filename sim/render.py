@@ -415,7 +415,7 @@ class Renderer:
         """Roadside sprites by unwrapped segment 0..N+D-1 (the first D segments' sprites are
         repeated after the last), so those of segments base+1..base+D-1 are one slice."""
         n, m = track.n_segments, len(track.sprite_kind)
-        segment = np.repeat(np.arange(n), np.diff(track.sprite_start))
+        segment = np.arange(n).repeat(np.diff(track.sprite_start))
         repeated = int(track.sprite_start[DRAW_DISTANCE])
         self.sprite_start = np.concatenate([track.sprite_start,
                                             track.sprite_start[1:DRAW_DISTANCE + 1] + m])
@@ -424,7 +424,7 @@ class Renderer:
         kind = again(track.sprite_kind.astype(np.int64))
         offset = again(track.sprite_offset)
         self.sprite_kind = kind
-        width, height = self.kind_size[:, kind]
+        width, height = self.kind_size.take(kind, axis=1)
         # left x and top y relative to the segment's projected point, width and height, all per
         # unit of scale; a sprite extends left of its point when its offset is negative
         self.sprite_box = np.stack((offset * ROAD_WIDTH * self.width / 2
