@@ -7,8 +7,8 @@ quote the ratio rather than the absolute numbers. A second, shorter run per env 
 time of an agent step into physics (12 updates), render (one observation), reset (amortised
 over the steps) and the rest (env bookkeeping, Gymnasium wrappers).
 
-    python bench/bench_sim.py            # about 10 s per env
-    python bench/bench_sim.py --quick    # about 2 s per env
+    python bench/bench_sim.py            # about 13 s per env (10 s + 3 s breakdown)
+    python bench/bench_sim.py --quick    # about 3 s per env
     python bench/bench_sim.py --profile  # also print the top of a cProfile of RacerTraffic-v0
 """
 import argparse
@@ -91,7 +91,7 @@ def car_racing():
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short runs (about 2 s per env)")
+    parser.add_argument("--quick", action="store_true", help="short runs (about 3 s per env)")
     parser.add_argument("--profile", action="store_true", help="cProfile RacerTraffic-v0")
     args = parser.parse_args()
     seconds = 2.0 if args.quick else 10.0
