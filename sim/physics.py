@@ -88,10 +88,11 @@ class _TrafficPlan:
     Built every PLAN_STEPS updates from bounds on how far things can move meanwhile: the player
     moves at most one segment per update relative to its segment (a collision only puts it back
     within its segment), a car dz = speed * dt. With those bounds:
-    - `steering`: cars that can be in the AI window and can meet a reason to steer (a slower car
-      or the player within 1..19 segments ahead, or |offset| > 0.9), each with its possible
-      blockers (slower cars that can come within 1..19 segments ahead of it), in creation
-      order. All other cars' offsets provably stay unchanged for these updates.
+    - `steering`: cars that can be in the AI window and can meet a reason to steer (the player
+      within 1..19 segments ahead, |offset| > 0.9, or a slower car within 1..19 segments ahead
+      that overlaps it now or can move sideways), each with its possible blockers (slower cars
+      that can come within 1..19 segments ahead of it), in creation order. All other cars'
+      offsets provably stay unchanged for these updates.
     - `close`: cars that can end an update in the player's segment (collision candidates).
     Everything is indexed into `index` (global car ids, ascending = creation order).
     """
@@ -139,8 +140,22 @@ class _TrafficPlan:
         closing = c[candidates, None] - c[None, :]
         blocks = (closing > 0) & ((seg[None, :] - seg[candidates, None]) % n
                                   <= AI_LOOKAHEAD + 1 + steps * closing)
-        steering = (np.logical_or.reduce(blocks, axis=1) | meets_player[candidates]
-                    | (np.abs(traffic.offset[pool[candidates]]) > 0.9))
+        offset = traffic.offset[pool]
+        width = SPRITE_WIDTHS[traffic.kind[pool]]
+        reason = meets_player[candidates] | (np.abs(offset[candidates]) > 0.9)
+        # A candidate with no reason now (no player in reach, |offset| <= 0.9, no blocker
+        # overlapping it) keeps its offset until one of its blockers moves sideways, so only
+        # those linked to a car with a reason can steer: grow that set to its fixed point.
+        overlapping = blocks & (np.abs(offset[candidates, None] - offset[None, :])
+                                <= (width[candidates, None] + width[None, :]) * 0.6)
+        steering = reason | np.logical_or.reduce(overlapping, axis=1)
+        while True:
+            moves = np.zeros(len(pool), dtype=bool)
+            moves[candidates[steering]] = True
+            grown = steering | np.logical_or.reduce(blocks & moves, axis=1)
+            if np.array_equal(grown, steering):
+                break
+            steering = grown
         involved = close.copy()
         involved[candidates[steering]] = True
         involved |= np.logical_or.reduce(blocks[steering], axis=0)
