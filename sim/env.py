@@ -209,7 +209,7 @@ class RacerEnv(gym.Env):
         if self._human_renderer is None:
             self._human_renderer = self._make_renderer(self.render_width, self.render_height,
                                                        human=True)
-        return self._human_renderer.render(self.player, self.traffic).copy()
+        return self._human_renderer.render(self.player, self.traffic)
 
     # --- internals ---
     def _start_episode(self, random_start_steps):
@@ -296,7 +296,7 @@ class RacerEnv(gym.Env):
         u = self.np_random.random(2)
         sign = -1.0 if u[1] < 0.5 else 1.0  # randomChoice([-1, 1])
         self.player.bounce = 1.5 * u[0] * self.player.speed / MAX_SPEED * sign
-        frame = self._obs_renderer.render(self.player, self.traffic)
+        frame = self._obs_renderer.render(self.player, self.traffic)  # a new array each time
         if self.obs_mode == "gray":
             return to_gray(frame)
-        return frame.copy()
+        return frame

@@ -378,11 +378,10 @@ class Renderer:
         self._allocate_frame()
 
     def _allocate_frame(self):
-        """The frame buffers: packed pixels, their bytes (a view), the RGB output, the kept
-        background composite and the sprite pass's scratch."""
+        """The frame buffers: packed pixels, their bytes (a view), the kept background
+        composite and the sprite pass's scratch."""
         self.frame_pixels = np.empty((self.height, self.width), dtype=np.uint32)
         self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(self.height, self.width, 4)
-        self.frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
         self.winner = np.empty(self.height * self.width, dtype=np.int64)  # _sprites' scratch
         self.background = np.empty((self.height, self.width), dtype=np.uint32)
         self.background_placement = None  # of the layers composited in self.background
@@ -390,7 +389,7 @@ class Renderer:
 
     def __getstate__(self):  # a pickled view would come back as a copy, and fonts do not pickle
         state = self.__dict__.copy()
-        for buffer in ("frame_pixels", "frame_bytes", "frame", "winner", "background", "font"):
+        for buffer in ("frame_pixels", "frame_bytes", "winner", "background", "font"):
             del state[buffer]
         return state
 
@@ -469,7 +468,10 @@ class Renderer:
             return
         runs = road_runs(centre, half_width, self.width)
         colours = RUN_COLOURS[n, self.road.color[proj.base + n]]
-        out[rows] = colours.ravel().repeat(runs.ravel()).reshape(len(rows), self.width)
+        first, last = rows[0], rows[-1]
+        if last - first + 1 == len(rows):  # the usual case: one block of rows (a plain slice)
+            rows = slice(first, last + 1)
+        out[rows] = colours.ravel().repeat(runs.ravel()).reshape(-1, self.width)
 
     def _instances(self, proj, drawn, drawn_maxy, traffic):
         """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, geometry
@@ -647,7 +649,7 @@ class Renderer:
         out[:] = np.asarray(image)
 
     def render(self, player, traffic=None):
-        """The (height, width, 3) uint8 frame. Reuses one buffer: copy it to keep it."""
+        """The (height, width, 3) uint8 frame, a new array each call (the caller may keep it)."""
         proj = project(self.road, player.position, player.x, self.width, self.height)
         drawn, drawn_maxy, row_owner = visible_segments(proj, self.height)
         pixels = self.frame_pixels
@@ -655,8 +657,9 @@ class Renderer:
         self._road(proj, row_owner, pixels)
         self._sprites(self._instances(proj, drawn, drawn_maxy, traffic),
                       self._player_pixels(proj, player), pixels)
+        frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
         for channel in range(3):  # three plain copies beat one strided copyto by 3x
-            self.frame[..., channel] = self.frame_bytes[..., channel]
+            frame[..., channel] = self.frame_bytes[..., channel]
         if self.human:
-            self._hud(player, self.frame)
-        return self.frame
+            self._hud(player, frame)
+        return frame
