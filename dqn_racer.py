@@ -434,6 +434,20 @@ def linear_epsilon(step, start, end, decay_steps):
 # ---------------------------------------------------------------------------------------------
 
 
+def importance_weights(ranks, alpha, beta):
+    """Importance-sampling weights of rank-based prioritized replay (Schaul et al. 2016).
+
+    w_i = (N P(i))^-beta / max_j w_j with P(i) proportional to rank_i^-alpha. N and the
+    normaliser of P cancel in the ratio, leaving w_i = (rank_i / max rank in the batch)^(alpha
+    beta): the largest weight of a batch is exactly 1 and the most often replayed (rank 1) gets
+    the smallest. ranks: 1-based (B,) ints -> (B,) float32.
+    """
+    ranks = np.asarray(ranks, dtype=np.float64)
+    if ranks.size == 0 or ranks.min() < 1:
+        raise ValueError(f"ranks must be a non-empty array of 1-based ranks, got {ranks}")
+    return ((ranks / ranks.max()) ** (alpha * beta)).astype(np.float32)
+
+
 class PrioritizedReplay(UniformReplay):
     """Rank-based prioritized replay (Schaul et al. 2016, appendix B2) with replay_ext's heap.
 
@@ -459,11 +473,11 @@ class PrioritizedReplay(UniformReplay):
     def sample(self, batch_size, beta):
         """One transition from each of batch_size rank segments, with importance weights."""
         for _ in range(1000):
-            slots, weights = self.heap.sample(beta)
+            slots, _, ranks = self.heap.sample(beta, return_ranks=True)
             k = self.num_added - 1 - (self.num_added - 1 - slots) % self.capacity
             bad = ~self._valid(k)
             if not bad.any():
-                return self._batch(slots, weights)
+                return self._batch(slots, importance_weights(ranks, self.heap.alpha, beta))
             self.heap.update(slots[bad], np.zeros(int(bad.sum())))
         raise RuntimeError("the replay holds almost no complete transitions; raise "
                            "--learning-starts")
