@@ -378,18 +378,17 @@ class Renderer:
         self._allocate_frame()
 
     def _allocate_frame(self):
-        """The frame buffers: packed pixels, their bytes (a view), the kept background
-        composite and the sprite pass's scratch."""
+        """The frame buffers: packed pixels, their bytes (a view) and the kept background
+        composite."""
         self.frame_pixels = np.empty((self.height, self.width), dtype=np.uint32)
         self.frame_bytes = self.frame_pixels.view(np.uint8).reshape(self.height, self.width, 4)
-        self.winner = np.empty(self.height * self.width, dtype=np.int64)  # _sprites' scratch
         self.background = np.empty((self.height, self.width), dtype=np.uint32)
         self.background_placement = None  # of the layers composited in self.background
         self.font = ImageFont.load_default() if self.human else None
 
     def __getstate__(self):  # a pickled view would come back as a copy, and fonts do not pickle
         state = self.__dict__.copy()
-        for buffer in ("frame_pixels", "frame_bytes", "winner", "background", "font"):
+        for buffer in ("frame_pixels", "frame_bytes", "background", "font"):
             del state[buffer]
         return state
 
@@ -607,9 +606,8 @@ class Renderer:
         return pixels, key
 
     def _sprites(self, instances, player_pixels, out):
-        """Draw sprites, cars and the player: where several cover a pixel, the one the game
-        paints last (its priority is highest) wins. Alpha is binary, so this is exactly
-        painting back to front."""
+        """Draw sprites, cars and the player back to front (the game's order: priority
+        ascending) with one assignment; alpha is binary, so this is exactly its painting."""
         flat = out.reshape(-1)
         colour = self.atlas.colour
         priority, player_pixel, player_source = player_pixels
@@ -628,11 +626,9 @@ class Renderer:
             key = np.concatenate([key[:first_after], player_pixel << 32 | player_source,
                                   key[first_after:]])
         key = key.take(self.atlas.opaque.take(key & SOURCE_MASK).nonzero()[0])
-        winner = self.winner
-        winner.fill(-1)
-        np.maximum.at(winner, key >> 32, np.arange(len(key)))
-        painted = (winner >= 0).nonzero()[0]
-        flat[painted] = colour.take(key.take(winner.take(painted)) & SOURCE_MASK)
+        # keys are in drawing order and numpy's 1-D integer assignment writes repeated
+        # indices in order, so the last (nearest) write wins (tests/test_render.py checks it)
+        flat[key >> 32] = colour.take(key & SOURCE_MASK)
         if player_last:
             flat[player_pixel] = colour.take(player_source)
 

@@ -239,6 +239,22 @@ def test_same_state_gives_the_same_frame():
     assert (Renderer(track, 84, 84).render(state, None) != a).any()
 
 
+def test_repeated_indices_in_one_assignment_keep_the_last_value():
+    """The sprite pass paints back to front with one assignment and relies on this."""
+    rng = np.random.default_rng(5)
+    for size in (1, 7, 84 * 84, 480 * 360):
+        index = rng.integers(0, size, 3 * size)
+        value = rng.integers(0, 2**32, 3 * size, dtype=np.uint64).astype(np.uint32)
+        painted = np.zeros(size, dtype=np.uint32)
+        painted[index] = value
+        expected = np.zeros(size, dtype=np.uint32)
+        last = {}
+        for i, v in zip(index.tolist(), value.tolist()):
+            last[i] = v
+        expected[list(last)] = list(last.values())
+        np.testing.assert_array_equal(painted, expected)
+
+
 def test_renderer_survives_pickling():
     track = make_track("v2")
     renderer = Renderer(track, 84, 84, human=True)
