@@ -1,0 +1,110 @@
+"""The README's commands work as written: every `python dqn_racer.py ...` line parses with the
+script's own parser, the files a run is documented to write are the ones the script writes, and
+the install and test commands are the ones CI (.ci/run) runs. Nothing is trained here."""
+import pathlib
+import re
+import shlex
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+CI = (ROOT / ".ci" / "run").read_text()
+
+
+def bash_lines():
+    """The commands of the README's ```bash blocks, comments removed."""
+    blocks = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
+    lines = [line.split("  #")[0].strip() for block in blocks for line in block.splitlines()]
+    return [line for line in lines if line and not line.startswith("#")]
+
+
+def trainer_commands():
+    """`python dqn_racer.py ...` from the code blocks and from inline `code` in the text."""
+    inline = re.findall(r"`(python dqn_racer\.py[^`]*)`", README)
+    return [c for c in bash_lines() + inline if c.startswith("python dqn_racer.py")]
+
+
+def test_readme_has_code_blocks_with_commands():
+    assert any(line.startswith("pip install") for line in bash_lines())
+    assert len(trainer_commands()) >= 4, trainer_commands()
+
+
+def test_trainer_commands_parse_with_the_scripts_parser(dqn, capsys):
+    parser = dqn.build_parser()
+    bad = []
+    for command in trainer_commands():
+        argv = shlex.split(command)[2:]
+        try:
+            given = vars(parser.parse_args(argv))
+        except SystemExit as exit:  # --help prints and exits 0; a bad flag exits 2
+            if exit.code != 0:
+                bad.append(command)
+            continue
+        dqn.Args(**given)  # every parsed flag is a setting of the run
+    capsys.readouterr()
+    assert not bad, f"README commands that dqn_racer.py's parser rejects: {bad}"
+
+
+def test_documented_options_are_flags(dqn):
+    # "--help lists every option of the paper as a flag (reward R1/R2, 3 or 9 actions, ...)"
+    flags = dqn.build_parser()._option_string_actions
+    for flag in ("--reward", "--action-set", "--obs-mode", "--history", "--double",
+                 "--prioritized", "--loss", "--optimizer", "--learning-rate", "--track",
+                 "--traffic", "--checkpoint-every", "--resume", "--eval", "--episodes", "--seed",
+                 "--json", "--gif"):
+        assert flag in flags, f"the README documents {flag}, which dqn_racer.py does not have"
+
+
+def test_documented_run_files_are_the_ones_written(dqn):
+    documented = set(re.findall(r"`([\w<>]+\.(?:json|csv|pt|state))`", README))
+    assert {"config.json", "metrics.csv", "last.pt", "best.pt", "resume.state"} <= documented
+    source = pathlib.Path(dqn.__file__).read_text()
+    for name in documented - {"summary.json"}:
+        written = name.replace("<N>", "{run.step}")
+        assert f'"{name}"' in source or f'"{written}"' in source or f"{written}" in source, (
+            f"the README says a run writes {name}, but dqn_racer.py never names it")
+
+
+def test_documented_metrics_columns_are_written(dqn):
+    row = re.search(r"`metrics\.csv` \| one row per episode: ([^|]+)\|", README).group(1)
+    documented = [c.strip() for c in re.split(r",\s+", row)]  # "1,000" has no space
+    column = {"step": "step", "episode reward": "episode_reward",
+              "rolling reward over 1,000 steps": "rolling_reward", "mean Q": "mean_q",
+              "loss": "loss", "ε": "epsilon", "turns completed": "turns_completed",
+              "laps": "laps", "steps/s": "steps_per_second", "episode": "episode"}
+    unknown = [c for c in documented if column.get(c) not in dqn.METRICS]
+    assert not unknown, f"README documents metrics.csv columns it does not write: {unknown}"
+
+
+def test_files_the_readme_names_exist():
+    named = set(re.findall(r"`((?:sim|replay_ext|tests|bench|tools|docs)/[\w./]*|[\w]+\.(?:py|md))`",
+                           README))
+    assert "dqn_racer.py" in named
+    missing = [p for p in named if not (ROOT / p).exists() and not (ROOT / "sim" / p).exists()]
+    assert not missing, f"the README names files that do not exist: {missing}"
+
+
+def pip_install_args(line):
+    words = shlex.split(line)
+    start = words.index("install") + 1
+    return {w for w in words[start:] if w not in ("--quiet", "-q")}
+
+
+def test_install_command_matches_ci():
+    readme_install = [line for line in bash_lines() if line.startswith("pip install")]
+    assert len(readme_install) == 1, readme_install
+    ci_installs = [line for line in CI.splitlines()
+                   if re.match(r"python -m pip install", line) and "--upgrade pip" not in line]
+    ci_args = set().union(*(pip_install_args(line) for line in ci_installs))
+    assert pip_install_args(readme_install[0]) == ci_args, (
+        f"README installs {readme_install[0]!r}; .ci/run installs {ci_installs}")
+
+
+def test_test_command_matches_ci():
+    assert "pytest" in bash_lines(), "the README's test command is a plain `pytest`"
+    ci_tests = [line for line in CI.splitlines() if re.match(r"python -m pytest", line)]
+    assert ci_tests and all(set(shlex.split(line)[3:]) <= {"-q"} for line in ci_tests), (
+        f".ci/run must run the whole suite as the README's `pytest` does: {ci_tests}")
+
+
+def test_pinned_torch_is_explained():
+    assert "torch==2.13.0" in " ".join(bash_lines()) and "`torch==2.13.0` is pinned" in README
