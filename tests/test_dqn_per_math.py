@@ -64,5 +64,6 @@ def test_prioritized_replay_returns_importance_weights_of_its_ranks(dqn):
     assert np.array_equal(batch.ids, ids)
     assert batch.weights == pytest.approx(dqn.importance_weights(ranks, 0.7, 0.6)), (
         "PrioritizedReplay.sample must weight its batch with importance_weights of the ranks")
-    assert batch.weights == pytest.approx(heap_weights, rel=1e-5)
+    assert batch.weights == pytest.approx(heap_weights, rel=1e-5), (
+        "PrioritizedReplay's weights must equal the heap's: (rank / max rank)^(alpha * beta)")
 
