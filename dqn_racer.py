@@ -455,7 +455,8 @@ class PrioritizedReplay(UniformReplay):
     at least once); after each update its priority becomes |TD error| of eq. (6). A slot that no
     longer holds a complete transition (an episode's first frame, or a frame whose predecessor
     was overwritten) is found when it is sampled: its priority is set to 0, which moves it to the
-    bottom of the heap, and the batch is drawn again.
+    bottom of the heap, and the batch is drawn again. The heap returns the ranks it drew;
+    importance_weights turns them into the batch's weights.
     """
 
     def __init__(self, capacity, frame_shape, history, seed, alpha, batch_size):
