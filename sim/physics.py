@@ -6,9 +6,10 @@ player moves with the speed from before this step; steering (left wins over righ
 drift; throttle/brake/coast; off-road deceleration and roadside-sprite collisions; car
 collisions (both against the segment found before the move); clamps; background rotation; lap
 timing. The player is plain Python floats (numpy on scalars is slow); the traffic is numpy
-arrays moved with one add per update, and the Python steering AI runs only for the few cars a
-_TrafficPlan (rebuilt every PLAN_STEPS updates from bounds on how far anything can move) says
-can have a reason to steer. That is an exact shortcut: tests compare it with a slow reference.
+arrays whose z for the next updates are tabled with the plan, and the Python steering AI runs
+only for the few cars a _TrafficPlan (rebuilt every PLAN_STEPS updates from bounds on how far
+anything can move) says can have a reason to steer. That is an exact shortcut: tests compare
+it with a slow reference.
 
 Deviations from JavaScript Racer:
 - The car steering AI (updateCarOffset) runs only for cars from AI_BEHIND (20) segments behind
@@ -120,7 +121,7 @@ class _TrafficPlan:
         pool = ((((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
                   < (hi - lo + 1) * SEGMENT_LENGTH).nonzero()[0]) if hi - lo < n - 1
                 else np.arange(len(z)))
-        self.may_wrap = (z >= self.wrap_from * SEGMENT_LENGTH).nonzero()[0].tolist()
+        may_wrap = (z >= self.wrap_from * SEGMENT_LENGTH).nonzero()[0].tolist()
         seg = (z[pool] // SEGMENT_LENGTH).astype(np.int64)
         ahead = (seg - player_segment) % n
         speed = traffic.speed[pool]
@@ -172,12 +173,25 @@ class _TrafficPlan:
         self.offsets = traffic.offset[self.index].tolist()
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
-        # their z and segment as Python floats, moved by update_cars with the same float
-        # operations as the array (cheaper than reading them back from it every update)
-        self.zs = z[self.index].tolist()
-        self.segs = (z[self.index] // SEGMENT_LENGTH).tolist()
+        # every car's z after 0..steps updates, row by row: one sequential accumulate makes
+        # the same float additions as moving the cars update by update; the few cars that may
+        # pass the end of the track are redone from where they wrap
+        self.z_table = table = np.empty((steps + 1, len(z)))
+        table[0] = z
+        table[1:] = self.dz
+        np.add.accumulate(table, axis=0, out=table)
+        for car in may_wrap:
+            column = table[:, car]
+            crossed = (column >= track.length).nonzero()[0]
+            while len(crossed):
+                rest = np.full(steps + 1 - crossed[0], self.dz[car])
+                rest[0] = column[crossed[0]] - track.length
+                column[crossed[0]:] = np.add.accumulate(rest)
+                crossed = (column >= track.length).nonzero()[0]
+        # the involved cars' rows as Python floats (and segments) for the AI loop
+        self.z_rows = table[:, self.index].tolist()
+        self.seg_rows = (table[:, self.index] // SEGMENT_LENGTH).tolist()
         self.dt = dt
-        self.dz_list = self.dz[self.index].tolist()
         self.steps_left = steps
 
 
@@ -220,21 +234,20 @@ def steer_direction(car_offset, obstacle_x):
 
 
 def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
-    """updateCars + updateCarOffset (spec A5.1) for one step; moves `traffic` in place.
-
-    All z move with one numpy add. The steering AI (in Python) runs for the cars of the AI
-    window (see Deviations) that a _TrafficPlan, rebuilt every PLAN_STEPS updates, says can have
-    a reason to steer; for all other cars it would return 0. Returns the cars in the player's
-    segment after the move as (z, offset, speed, width) tuples, in creation order, for the
-    collision test.
+    """updateCars + updateCarOffset (spec A5.1) for one step; moves `traffic` (offsets in
+    place; z becomes the next row of the plan's table). The steering AI (in Python) runs for
+    the cars of the AI window (see Deviations) that a _TrafficPlan, rebuilt every PLAN_STEPS
+    updates, says can have a reason to steer; for all other cars it would return 0. Returns the
+    cars in the player's segment after the move as (z, offset, speed, width) tuples, in
+    creation order, for the collision test.
     """
     plan = traffic.plan
     if plan is None or plan.steps_left == 0 or plan.dt != dt:
         plan = traffic.plan = _TrafficPlan(track, traffic, player_segment, dt, plan)
+    done = PLAN_STEPS - plan.steps_left  # updates since the plan was built
     plan.steps_left -= 1
     n = track.n_segments
-    length = track.length
-    offsets, speeds, widths, zs, segs = plan.offsets, plan.speeds, plan.widths, plan.zs, plan.segs
+    offsets, speeds, widths, segs = plan.offsets, plan.speeds, plan.widths, plan.seg_rows[done]
     moved = []
     lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
     window_end, behind_from = DRAW_DISTANCE + AI_LOOKAHEAD, n - AI_BEHIND
@@ -267,16 +280,8 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
         moved.append(k)
     for k in moved:
         traffic.offset[plan.cars[k]] = offsets[k]
-    traffic.z += plan.dz
-    for car in plan.may_wrap:  # the few cars near the end of the track
-        if traffic.z[car] >= length:
-            traffic.z[car] -= length
-    for k, dz in enumerate(plan.dz_list):  # the involved cars' z and segment after the move
-        z = zs[k] + dz
-        if z >= length:
-            z -= length
-        zs[k] = z
-        segs[k] = z // SEGMENT_LENGTH
+    traffic.z = plan.z_table[done + 1]  # every car moved (a row of the plan's table)
+    zs, segs = plan.z_rows[done + 1], plan.seg_rows[done + 1]
     cars_here = []
     for k in plan.close:
         if segs[k] == player_segment:
