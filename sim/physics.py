@@ -41,7 +41,7 @@ from sim.track import (ACCEL, BREAKING, CARS, CENTRIFUGAL, DECEL, DRAW_DISTANCE,
 AI_LOOKAHEAD = 20  # the car AI looks at segments 1..19 ahead
 AI_BEHIND = 20     # cars this many segments behind the player still steer (see Deviations)
 PLAYER_X_LIMIT = 3
-PLAN_STEPS = 36    # updates between rebuilds of the traffic plan (measured best of 8..48)
+PLAN_STEPS = 48    # updates between rebuilds of the traffic plan (measured best of 24..72)
 
 
 @dataclass
