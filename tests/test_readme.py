@@ -76,8 +76,8 @@ def test_documented_metrics_columns_are_written(dqn):
 
 
 def test_files_the_readme_names_exist():
-    named = set(re.findall(r"`((?:sim|replay_ext|tests|bench|tools|docs)/[\w./]*|[\w]+\.(?:py|md))`",
-                           README))
+    pattern = r"`((?:sim|replay_ext|tests|bench|tools|docs)/[\w./]*|\w+\.(?:py|md))`"
+    named = set(re.findall(pattern, README))
     assert "dqn_racer.py" in named
     missing = [p for p in named if not (ROOT / p).exists() and not (ROOT / "sim" / p).exists()]
     assert not missing, f"the README names files that do not exist: {missing}"

@@ -4,6 +4,7 @@ every dqn_racer.py flag they name exists, and the tutorial's worked examples hol
 import ast
 import pathlib
 import re
+import shlex
 import subprocess
 import sys
 
@@ -135,8 +136,6 @@ def pytest_commands():
 
 def parse_pytest_command(command):
     """(test files, -k expression or None, unknown options) of one pytest command line."""
-    import shlex
-
     words = shlex.split(command)[1:]
     files, keyword, unknown = [], None, []
     i = 0
