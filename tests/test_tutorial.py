@@ -228,3 +228,21 @@ def test_worked_examples(dqn):
     assert heap.segment_boundaries().tolist() == [1, 1, 3, 5, 8], "section 8: N 8, k 4, alpha 0.7"
     assert dqn.importance_weights(np.array([1, 2, 4, 7]), 0.7, 0.5) == pytest.approx(
         [0.506, 0.645, 0.822, 1.000], abs=1e-3), "section 8: (r / 7)^0.35"
+
+
+def test_projection_worked_example():
+    """Tutorial section 13: on a flat straight at 480x360, the near edge of the segment 2,000
+    units ahead of the camera projects to row 256 with a half width of 201 px, and the one at
+    4,000 units to row 218 and 101 px; the horizon is row 180."""
+    from sim.render import RoadArrays, project
+    from sim.track import SEGMENT_LENGTH, make_track
+
+    proj = project(RoadArrays(make_track("straight")), 0.0, 0.0, 480, 360)
+    x, y, w = proj.screen[1:, 0]  # p1 (near edge) of the segments n = 0 .. D-1
+    for distance, row, half_width in ((2000, 256, 201), (4000, 218, 101)):
+        n = distance // SEGMENT_LENGTH
+        assert (y[n], w[n], x[n]) == (row, half_width, 240), (
+            f"segment {n} ({distance} units ahead) should project to row {row}, half width "
+            f"{half_width}, centre 240; got row {y[n]}, half width {w[n]}, centre {x[n]}")
+    # the last drawn segment, 59,800 units ahead: 180 + 0.839 * 1000 * 180 / 59800 = 182.5
+    assert y[-1] == 183, "the far end of the road lies just below the horizon (row 180)"
