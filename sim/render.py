@@ -481,11 +481,16 @@ class Renderer:
         n_sprites = rows.stop - rows.start
         n_cars = 0
         if traffic is not None and len(traffic.z):
-            # (segment - base - 1) mod N is below D - 1 exactly for n = 1..D-1
-            after = traffic.z // SEGMENT_LENGTH
-            after -= proj.base + 1
-            after %= self.road.n_segments
-            cars = (after < DRAW_DISTANCE - 1).nonzero()[0]
+            # z of segments base+1..base+D-1 (mod N): comparisons with whole segments' z are
+            # exactly the floored segment index's, and cheaper
+            z, length = traffic.z, self.road.length
+            near_z = (proj.base + 1) * SEGMENT_LENGTH
+            far_z = (proj.base + DRAW_DISTANCE) * SEGMENT_LENGTH
+            if far_z <= length:
+                ahead = (z >= near_z) & (z < far_z)
+            else:
+                ahead = (z >= near_z) | (z < far_z - length)
+            cars = ahead.nonzero()[0]
             n_cars = len(cars)
         total = n_sprites + n_cars
         if not total:
@@ -505,7 +510,11 @@ class Renderer:
             order[part] = self.sprite_order[rows]
         if n_cars:
             part = slice(n_sprites, total)
-            n[part] = car_n = after.take(cars).astype(np.int64) + 1
+            car_n = (z.take(cars) // SEGMENT_LENGTH).astype(np.int64)
+            car_n -= proj.base
+            if far_z > length:
+                car_n %= self.road.n_segments
+            n[part] = car_n
             car_kind = traffic.kind.take(cars)
             kind = np.concatenate((kind, car_kind)) if n_sprites else car_kind.astype(np.int64)
             near, far = proj.screen[:3].take(car_n, axis=2).transpose(1, 0, 2)
