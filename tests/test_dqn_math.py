@@ -50,7 +50,8 @@ def test_buggy_double_dqn_target_differs_on_designed_example(dqn):
     next_q_target = t([[1.0, 5.0]])
     correct = dqn.double_dqn_target(rewards, terminated, GAMMA, next_q_online, next_q_target)
     buggy = dqn.buggy_double_dqn_target(rewards, terminated, GAMMA, q_online_s, next_q_target)
-    assert correct.item() == pytest.approx(0.9 * 5.0)
+    assert correct.item() == pytest.approx(0.9 * 5.0), (
+        "double_dqn_target: the online net picks action 1 on s', the target net values it 5.0")
     assert buggy.item() == pytest.approx(0.9 * 1.0), (
         "buggy_double_dqn_target reproduces the original bug: argmax of the online Q on s, "
         "evaluated by the target net on s'")
@@ -82,8 +83,8 @@ def test_huber_and_paper_loss_values_and_gradients(dqn, x, huber, huber_grad, pa
 
 
 def test_losses_at_one_and_the_paper_gradient_jump(dqn):
-    assert dqn.huber_loss(t([1.0])).item() == pytest.approx(0.5)
-    assert dqn.paper_loss(t([1.0])).item() == pytest.approx(1.0)
+    assert dqn.huber_loss(t([1.0])).item() == pytest.approx(0.5), "Huber at 1 is 0.5 * 1^2"
+    assert dqn.paper_loss(t([1.0])).item() == pytest.approx(1.0), "min(|1|, 1^2) = 1"
     grads = []
     for x in (1.0 - 1e-3, 1.0 + 1e-3):
         for loss_fn in (dqn.huber_loss, dqn.paper_loss):
@@ -101,21 +102,23 @@ def test_losses_apply_importance_weights_and_average(dqn):
     delta, weights = t([0.5, 2.0]), t([1.0, 0.25])
     assert dqn.huber_loss(delta, weights).item() == pytest.approx((0.125 + 0.25 * 1.5) / 2), (
         "huber_loss must multiply each sample's loss by its weight, then average over the batch")
-    assert dqn.paper_loss(delta, weights).item() == pytest.approx((0.25 + 0.25 * 2.0) / 2)
+    assert dqn.paper_loss(delta, weights).item() == pytest.approx((0.25 + 0.25 * 2.0) / 2), (
+        "paper_loss must multiply each sample's loss by its weight, then average over the batch")
 
 
 def test_linear_epsilon_is_clamped(dqn):
     eps = [dqn.linear_epsilon(step, 1.0, 0.1, 500_000) for step in (0, 250_000, 500_000, 600_000,
                                                                   10_000_000)]
-    assert eps[:3] == pytest.approx([1.0, 0.55, 0.1])
+    assert eps[:3] == pytest.approx([1.0, 0.55, 0.1]), (
+        "epsilon falls linearly: 1.0 at step 0, halfway (0.55) at 250k, 0.1 at 500k")
     assert eps[3] == pytest.approx(0.1) and eps[4] == pytest.approx(0.1), (
         "epsilon must stay at its final value after the schedule (the original went below 0)")
 
 
 def test_linear_beta(dqn):
-    assert dqn.linear_beta(0, 0.5, 1000) == pytest.approx(0.5)
-    assert dqn.linear_beta(500, 0.5, 1000) == pytest.approx(0.75)
-    assert dqn.linear_beta(1000, 0.5, 1000) == pytest.approx(1.0)
+    assert dqn.linear_beta(0, 0.5, 1000) == pytest.approx(0.5), "beta starts at beta0"
+    assert dqn.linear_beta(500, 0.5, 1000) == pytest.approx(0.75), "beta rises linearly"
+    assert dqn.linear_beta(1000, 0.5, 1000) == pytest.approx(1.0), "beta reaches 1 at the end"
     assert dqn.linear_beta(5000, 0.5, 1000) == pytest.approx(1.0), "beta must stop at 1"
 
 
@@ -124,7 +127,8 @@ def test_linear_beta(dqn):
 def test_network_shapes_and_parameter_count(dqn, obs_mode, history, channels):
     config = {"obs_mode": obs_mode, "history": history, "action_set": "3", "obs_size": 84}
     net = dqn.make_network(config, torch.device("cpu"))
-    assert net.features[0].in_channels == channels
+    assert net.features[0].in_channels == channels, (
+        f"obs_mode {obs_mode} with history {history} stacks {channels} input channels")
     states = torch.randint(0, 256, (2, 84, 84, channels), dtype=torch.uint8)
     assert net(states).shape == (2, 3), "one Q-value per action for every state"
     n_params = sum(p.numel() for p in net.parameters())
@@ -158,8 +162,9 @@ def test_learn_step_moves_q_toward_target(dqn):
         last = dqn.learn(net, target, optimizer, batch, args, torch.device("cpu"))
     with torch.no_grad():
         q = net(torch.from_numpy(states)).gather(1, torch.tensor([[0], [1], [0], [1]]))
-    assert first.td_errors.shape == (4,)
+    assert first.td_errors.shape == (4,), "learn returns one TD error per sample"
     assert abs(last.td_errors).mean() < 0.5 * abs(first.td_errors).mean(), (
         "repeated updates on terminal transitions with reward 1 must move Q(s, a) toward 1")
-    assert torch.allclose(q, torch.ones_like(q), atol=0.3)
-    assert math.isfinite(last.loss) and math.isfinite(last.mean_q)
+    assert torch.allclose(q, torch.ones_like(q), atol=0.3), (
+        "after 21 updates Q(s, a) of these terminal transitions must be close to their reward 1")
+    assert math.isfinite(last.loss) and math.isfinite(last.mean_q), "loss and mean Q are finite"

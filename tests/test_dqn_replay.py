@@ -78,7 +78,8 @@ def check_batch(batch, reference, n_added, capacity, history):
             f"s of the transition ending at frame {k} is wrong (history {history}): frames "
             f"before the episode's first frame must repeat that first frame")
         assert np.array_equal(batch.next_states[j], s_next), f"s' at frame {k} is wrong"
-        assert batch.actions[j] == a and batch.rewards[j] == pytest.approx(r)
+        assert batch.actions[j] == a and batch.rewards[j] == pytest.approx(r), (
+            "the action and reward of a transition are the ones stored with its s' frame")
         assert batch.terminated[j] == term, "terminated must be the flag stored with s'"
         seen.add(k)
     return seen, valid
@@ -98,7 +99,8 @@ def test_uniform_replay_matches_reference_with_wraparound(dqn, history):
             valid_all.update(valid)
 
     n = play(replay, reference, 300, np.random.default_rng(history), on_add=sample_now)
-    assert len(replay) == capacity and replay.num_added == n
+    assert len(replay) == capacity and replay.num_added == n, (
+        "a full ring holds `capacity` frames; num_added counts every frame ever written")
     # With many samples at the end every still-complete transition must show up.
     seen = set()
     for _ in range(60):
@@ -158,7 +160,8 @@ def test_prioritized_replay_samples_only_complete_transitions(dqn, history):
             check_batch(batch, reference, n_added, capacity, history)
             assert batch.weights.max() == pytest.approx(1.0), (
                 "importance weights are normalised so the largest in a batch is 1")
-            assert np.all((batch.weights > 0) & (batch.weights <= 1.0))
+            assert np.all((batch.weights > 0) & (batch.weights <= 1.0)), (
+                "importance weights lie in (0, 1]")
             replay.update_priorities(batch.ids, rng.normal(size=8))
 
     play(replay, reference, 400, rng, on_add=sample_and_update)
