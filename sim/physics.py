@@ -102,7 +102,7 @@ class _TrafficPlan:
         n = track.n_segments
         steps = PLAN_STEPS
         if previous is not None and previous.dt == dt:  # car speeds never change
-            self.dz, self.wrap_from = previous.dz, previous.wrap_from
+            self.dz = previous.dz
             player_margin, car_margin = previous.margins
         else:
             self.dz = traffic.speed * dt
@@ -110,7 +110,6 @@ class _TrafficPlan:
             spread = top - float(traffic.speed.min()) * dt / SEGMENT_LENGTH
             player_margin = math.ceil(steps * (1 + top)) + 2
             car_margin = math.ceil(steps * spread) + 2
-            self.wrap_from = track.n_segments - 2 - steps * top  # cars beyond may wrap
         self.margins = player_margin, car_margin
         # the only cars that can be in the AI window or within 1..19 segments ahead of one
         # (few whole-array operations: they dominate the cost of a plan; m.nonzero()[0] is
@@ -121,7 +120,6 @@ class _TrafficPlan:
         pool = ((((z - (player_segment + lo) * SEGMENT_LENGTH) % track.length
                   < (hi - lo + 1) * SEGMENT_LENGTH).nonzero()[0]) if hi - lo < n - 1
                 else np.arange(len(z)))
-        may_wrap = (z >= self.wrap_from * SEGMENT_LENGTH).nonzero()[0].tolist()
         seg = (z[pool] // SEGMENT_LENGTH).astype(np.int64)
         ahead = (seg - player_segment) % n
         speed = traffic.speed[pool]
@@ -174,13 +172,13 @@ class _TrafficPlan:
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
         # every car's z after 0..steps updates, row by row: one sequential accumulate makes
-        # the same float additions as moving the cars update by update; the few cars that may
-        # pass the end of the track are redone from where they wrap
+        # the same float additions as moving the cars update by update; the few cars that
+        # pass the end of the track (z only grows) are redone from where they wrap
         self.z_table = table = np.empty((steps + 1, len(z)))
         table[0] = z
         table[1:] = self.dz
         np.add.accumulate(table, axis=0, out=table)
-        for car in may_wrap:
+        for car in (table[-1] >= track.length).nonzero()[0].tolist():
             column = table[:, car]
             crossed = (column >= track.length).nonzero()[0]
             while len(crossed):
@@ -189,8 +187,9 @@ class _TrafficPlan:
                 column[crossed[0]:] = np.add.accumulate(rest)
                 crossed = (column >= track.length).nonzero()[0]
         # the involved cars' rows as Python floats (and segments) for the AI loop
-        self.z_rows = table[:, self.index].tolist()
-        self.seg_rows = (table[:, self.index] // SEGMENT_LENGTH).tolist()
+        involved_z = table[:, self.index]
+        self.z_rows = involved_z.tolist()
+        self.seg_rows = (involved_z // SEGMENT_LENGTH).tolist()
         self.dt = dt
         self.steps_left = steps
 
