@@ -929,28 +929,44 @@ def train(args):
 
 
 def annotate(frame, qs, action, action_names):
-    """The human view with the Q-values and the chosen action written on it (for the GIF)."""
+    """The human view with the Q-values (if the policy has them) and the chosen action written
+    on it (for the GIF)."""
     from PIL import Image, ImageDraw
 
     image = Image.fromarray(frame)
     draw = ImageDraw.Draw(image)
     top = image.height - 8 - 12 * len(action_names)  # bottom left, clear of the game's HUD
     draw.rectangle((4, top - 4, 170, image.height - 4), fill=(0, 0, 0))
-    for i, (name, q) in enumerate(zip(action_names, qs)):
+    for i, name in enumerate(action_names):
         mark = ">" if i == action else " "
-        draw.text((8, top + 12 * i), f"{mark} {name}: {q:+.3f}",
+        value = f": {qs[i]:+.3f}" if qs is not None else ""
+        draw.text((8, top + 12 * i), f"{mark} {name}{value}",
                   fill=(255, 255, 0) if i == action else (255, 255, 255))
     return image
 
 
 def evaluate(args, weights):
-    """Drive `episodes` greedy episodes with the checkpoint's weights; print and return
-    per-episode and total results. args holds the checkpoint's NETWORK_KEYS."""
+    """Greedy driving with the checkpoint's weights (args holds its NETWORK_KEYS)."""
     device = select_device(args.device)
     seed_everything(args.seed, device, args.threads)
     q_net = make_network(network_config(args), device)
     q_net.load_state_dict(weights)
     q_net.eval()
+
+    def greedy(state, env):
+        qs = q_values(q_net, state, device)
+        return int(qs.argmax()), qs
+
+    return drive_episodes(args, greedy, args.eval)
+
+
+def drive_episodes(args, policy, label):
+    """Drive args.episodes episodes from random starts (args.random_start_steps random actions
+    first) until a crash or args.eval_laps laps; print and return per-episode and total results.
+
+    policy(state, env) -> (action, Q-values or None); the same evaluation serves the trained
+    agent and the baselines of experiments/baselines.py. label names the policy in the summary.
+    """
     env = make_env(args, render_mode="rgb_array" if args.gif else None, max_laps=args.eval_laps)
     action_names = env.unwrapped.action_names
     stack = FrameStack(args.history)
@@ -961,8 +977,7 @@ def evaluate(args, weights):
         stack.reset(obs)
         speeds, terminated, truncated = [], False, False
         while not (terminated or truncated):
-            qs = q_values(q_net, stack.state(), device)
-            action = int(qs.argmax())
+            action, qs = policy(stack.state(), env)
             if args.gif and episode == 0 and len(gif_frames) < args.gif_steps:
                 gif_frames.append(annotate(env.render(), qs, action, action_names))
             obs, _, terminated, truncated, info = env.step(action)
@@ -985,7 +1000,7 @@ def evaluate(args, weights):
     print("total: turns {turns_completed} (mean {mean_turns_completed:.2f}), laps {laps}, "
           "crashes {crashes}/{episodes}, distance {distance:.0f}, mean speed {mean_speed:.3f} "
           "of max".format(**total))
-    summary = {"checkpoint": args.eval, "config": network_config(args), "seed": args.seed,
+    summary = {"checkpoint": label, "config": network_config(args), "seed": args.seed,
                "random_start_steps": args.random_start_steps, "eval_laps": args.eval_laps,
                "track": args.track, "traffic": args.traffic, "episodes": episodes, "total": total}
     if args.json:
