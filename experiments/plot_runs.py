@@ -1,0 +1,108 @@
+"""Turn run folders into learning-curve figures: the mean over seeds and its spread.
+
+    python experiments/plot_runs.py --out results/fig6_reward.png \
+        --group R1 'runs/fig6_r1_s*' --group R2 'runs/fig6_r2_s*'
+    python experiments/plot_runs.py --metric loss --out results/fig8_loss.png \
+        --group 1e-3 'runs/lr_1e-3_s*' --group 1e-4 'runs/lr_1e-4_s*'
+
+Each --group LABEL GLOB is one curve: the runs (folders with a metrics.csv written by
+dqn_racer.py) matching GLOB, usually the same settings with different seeds. Every run's metric
+is averaged over its last --smooth episodes and put on a common grid of agent steps (the value
+of the latest episode that ended at or before each grid step), then the curve shows the mean over the group's runs and a band from the lowest
+to the highest run. Needs the `plots` extra (matplotlib).
+"""
+import argparse
+import csv
+import glob
+import os
+import warnings
+
+import numpy as np
+
+METRICS = ("rolling_reward", "episode_reward", "turns_completed", "loss", "mean_q", "epsilon")
+
+
+def read_metric(run_dir, metric):
+    """(steps, values) of one run's metrics.csv, skipping episodes where the metric is empty
+    (loss and mean Q are empty before learning starts)."""
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.isfile(path):
+        raise ValueError(f"{run_dir!r} has no metrics.csv")
+    steps, values = [], []
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            if metric not in row:
+                raise ValueError(f"{path}: no column {metric!r}")
+            if row[metric] != "":
+                steps.append(int(row["step"]))
+                values.append(float(row[metric]))
+    return np.array(steps), np.array(values)
+
+
+def on_grid(steps, values, grid):
+    """The value of the latest episode ending at or before each grid step (NaN before the
+    first one)."""
+    index = np.searchsorted(steps, grid, side="right") - 1
+    return np.where(index >= 0, values[np.maximum(index, 0)], np.nan)
+
+
+def trailing_mean(values, window):
+    """Mean of the last `window` values at each position (fewer at the start)."""
+    sums = np.cumsum(np.concatenate([[0.0], values]))
+    starts = np.maximum(np.arange(1, len(values) + 1) - window, 0)
+    return (sums[1:] - sums[starts]) / (np.arange(1, len(values) + 1) - starts)
+
+
+def group_curves(run_dirs, metric, points=200, smooth=1):
+    """(grid, mean, low, high) over the runs, on a grid up to the shortest run's last step;
+    each run's per-episode values are first averaged over its last `smooth` episodes."""
+    series = [read_metric(run_dir, metric) for run_dir in run_dirs]
+    series = [(s, trailing_mean(v, smooth)) for s, v in series if len(s)]
+    if not series:
+        raise ValueError(f"no run in {run_dirs} has values of {metric!r}")
+    end = min(s[-1] for s, _ in series)
+    grid = np.linspace(0, end, points)
+    curves = np.stack([on_grid(s, v, grid) for s, v in series])
+    with warnings.catch_warnings():  # columns before any run's first value are all NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return grid, np.nanmean(curves, 0), np.nanmin(curves, 0), np.nanmax(curves, 0)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--group", nargs=2, action="append", metavar=("LABEL", "GLOB"),
+                        required=True, help="a curve: its label and a glob of run folders")
+    parser.add_argument("--metric", default="rolling_reward", choices=METRICS)
+    parser.add_argument("--out", required=True, help="the PNG to write")
+    parser.add_argument("--smooth", type=int, default=20,
+                        help="average each run over its last N episodes first")
+    parser.add_argument("--title", default="")
+    args = parser.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, pattern in args.group:
+        run_dirs = sorted(glob.glob(pattern))
+        if not run_dirs:
+            parser.error(f"--group {label}: no run folder matches {pattern!r}")
+        grid, mean, low, high = group_curves(run_dirs, args.metric, smooth=args.smooth)
+        line, = ax.plot(grid, mean, label=f"{label} ({len(run_dirs)} runs)")
+        ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel(args.metric.replace("_", " "))
+    ax.set_title(args.title or f"{args.metric.replace('_', ' ')} (last {args.smooth} episodes): "
+                 f"mean over runs, band = min-max")
+    ax.legend()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    plt.close(fig)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
