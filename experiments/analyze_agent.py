@@ -1,5 +1,4 @@
-"""The paper's analysis figures for one checkpoint: the actions it chooses (Figure 9), a t-SNE
-embedding of its last hidden layer (Figure 10) and saliency maps.
+"""The paper's analysis figures for one checkpoint: action shares, t-SNE and saliency maps.
 
     python experiments/analyze_agent.py runs/NAME/best.pt --out results/NAME --episodes 3 --seed 3
     python experiments/analyze_agent.py runs/NAME/best.pt --out results/NAME --episodes 10 \
@@ -8,7 +7,7 @@ embedding of its last hidden layer (Figure 10) and saliency maps.
 The agent drives greedily from random starts through the trainer's own evaluation
 (dqn_racer.drive_episodes, so it drives exactly as `dqn_racer.py --eval` does) with a policy
 that records, every step, the state, the chosen action, the Q-values and the 512 activations of
-the last hidden layer. Every option after the analysis' own is a dqn_racer.py flag (--episodes,
+the last hidden layer. Every other option is a dqn_racer.py flag (--episodes,
 --seed, --track, --traffic, --random-start-steps, --eval-laps, ...); the network settings come
 from the checkpoint. It writes
 
@@ -176,9 +175,10 @@ def plot_tsne(plt, points, actions, max_q, frames, thumbnails, names, title, pat
 
 
 def plot_saliency(plt, frames, maps, captions, title, path):
-    fig, axes = plt.subplots(2, len(frames), figsize=(3 * len(frames), 6.2), squeeze=False)
+    fig, axes = plt.subplots(2, len(frames), figsize=(max(8, 3 * len(frames)), 6.6),
+                             squeeze=False)
     for column, (frame, saliency, caption) in enumerate(zip(frames, maps, captions)):
-        axes[0, column].imshow(frame, cmap="gray")
+        axes[0, column].imshow(frame, cmap="gray", vmin=0, vmax=255)
         axes[0, column].set_title(caption, fontsize=9)
         axes[1, column].imshow(saliency, cmap="inferno", vmin=0, vmax=1)
         for ax in axes[:, column]:
@@ -190,19 +190,26 @@ def plot_saliency(plt, frames, maps, captions, title, path):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", help="a .pt file written by dqn_racer.py")
-    parser.add_argument("--out", required=True,
-                        help="prefix of the files to write: <out>_actions.png, ...")
-    parser.add_argument("--max-points", type=int, default=2000,
-                        help="t-SNE of at most this many states (seeded random subsample)")
-    parser.add_argument("--thumbnails", type=int, default=4,
-                        help="frames attached to the t-SNE points at the embedding's extremes")
-    parser.add_argument("--saliency-frames", type=int, default=4,
-                        help="saliency maps of this many states spread over the first episode")
-    known, rest = parser.parse_known_args(argv)
-    trainer_parser = dqn_racer.build_parser()
-    given = vars(trainer_parser.parse_args(rest))
+    # One parser for the analysis' options and dqn_racer's flags, so they mix in any order.
+    parser = dqn_racer.build_parser()
+    parser.description = __doc__.splitlines()[0]
+    own = parser.add_argument_group("analysis (every other option is a dqn_racer.py flag)")
+    own.add_argument("checkpoint", help="a .pt file written by dqn_racer.py")
+    own.add_argument("--out", required=True,
+                     help="prefix of the files to write: <out>_actions.png, ...")
+    own.add_argument("--max-points", type=int, default=2000,
+                     help="t-SNE of at most this many states, a seeded random subsample "
+                          "(default: %(default)s)")
+    own.add_argument("--thumbnails", type=int, default=4,
+                     help="frames attached to the t-SNE points at the embedding's extremes "
+                          "(default: %(default)s)")
+    own.add_argument("--saliency-frames", type=int, default=4,
+                     help="saliency maps of this many states spread over the first episode "
+                          "(default: %(default)s)")
+    given = vars(parser.parse_args(argv))
+    known = argparse.Namespace(**{name: given.pop(name) for name in
+                                  ("checkpoint", "out", "max_points", "thumbnails",
+                                   "saliency_frames")})
     args = dqn_racer.Args(**given)
     try:
         dqn_racer.validate(args)
@@ -264,8 +271,9 @@ def main(argv=None):
     plot_saliency(plt, [last_frame(recording.states[i], args.obs_mode) for i in saliency_steps],
                   [saliency_map(q_net, recording.states[i]) for i in saliency_steps],
                   [f"step {i}: {names[actions[i]]}" for i in saliency_steps],
-                  f"top: states along episode 0 and the greedy action; bottom: saliency "
-                  f"|dQ(s, a) / d pixel|, max over channels\n{label}", paths["saliency"])
+                  f"top: the newest frame of states along episode 0, the greedy action a\n"
+                  f"bottom: saliency |dQ(s, a) / d pixel|, max over channels\n{label}",
+                  paths["saliency"])
 
     analysis = {"checkpoint": known.checkpoint, "config": dqn_racer.network_config(args),
                 "seed": args.seed, "states": n_states, "action_names": list(names),

@@ -1,14 +1,18 @@
 """experiments/analyze_agent.py: action shares, saliency maps and t-SNE thumbnails by known
-answers, and the four outputs of a run on a checkpoint trained here for 200 steps."""
+answers, and the four outputs of a run on a checkpoint trained here for 200 steps. Also: the
+commands of experiments/README.md parse, and every run they plot or analyze is trained there."""
 import json
 import pathlib
+import re
+import shlex
 import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
 import analyze_agent  # noqa: E402
 
 
@@ -116,9 +120,9 @@ def test_analysis_of_a_tiny_checkpoint(tmp_path, capsys):
         "--obs-size", "36", "--track", "easy", "--runs-dir", str(tmp_path), "--run-name", "t",
         "--threads", "1"])
     out = tmp_path / "figures" / "t"
-    analysis = analyze_agent.main([
-        str(tmp_path / "t" / "last.pt"), "--out", str(out), "--max-points", "5",
-        "--episodes", "2", "--track", "easy", "--max-episode-steps", "30", "--threads", "1"])
+    analysis = analyze_agent.main([  # dqn_racer flags and the analysis' mix in any order
+        "--threads", "1", str(tmp_path / "t" / "last.pt"), "--out", str(out), "--max-points",
+        "5", "--episodes", "2", "--track", "easy", "--max-episode-steps", "30"])
     for suffix in ("_actions.png", "_tsne.png", "_saliency.png"):
         assert (tmp_path / "figures" / f"t{suffix}").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     saved = json.loads((tmp_path / "figures" / "t_analysis.json").read_text())
@@ -129,3 +133,33 @@ def test_analysis_of_a_tiny_checkpoint(tmp_path, capsys):
     assert saved["states"] == sum(steps), "one recorded state per step driven"
     assert saved["tsne_states"] == min(5, saved["states"])
     assert saved["saliency_steps"][0] == 0 and saved["saliency_steps"][-1] == steps[0] - 1
+
+
+def test_bad_options_name_the_problem(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit:
+        analyze_agent.main([str(tmp_path / "none.pt"), "--out", str(tmp_path / "x")])
+    assert exit.value.code == 2 and "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        analyze_agent.main([str(tmp_path / "none.pt"), "--out", "x", "--max-points", "0"])
+    assert "--max-points must be > 0, got 0" in capsys.readouterr().err
+
+
+def test_experiments_readme_commands_parse_and_use_trained_runs(dqn):
+    text = (ROOT / "experiments" / "README.md").read_text()
+    code = "\n".join(re.findall(r"```bash\n(.*?)```", text, flags=re.S))
+    commands = [shlex.split(c.replace("$seed", "1")) for c in re.findall(r"python [^;\n]+", code)]
+    assert len(commands) > 20
+    trained = set()
+    for argv in commands:
+        assert (ROOT / argv[1]).is_file(), f"no script {argv[1]}"
+        if argv[1] == "dqn_racer.py":
+            args = dqn.Args(**vars(dqn.build_parser().parse_args(argv[2:])))
+            dqn.validate(args)
+            if not args.eval:
+                trained.add(args.run_name)
+    assert {f"{name}_s1" for name in ("base", "fig6_r1", "fig6_r2", "lr_1e-3", "lr_1e-5",
+                                      "naive", "ddqn_per", "adam", "adagrad", "gray_h1",
+                                      "gray_h4")} == trained
+    used = re.findall(r"runs/([\w.-]+?)(?:_s\*|_s1/best\.pt)", code.replace("$seed", "1"))
+    assert len(used) > 20 and {f"{name}_s1" for name in used} <= trained, (
+        "the plots, analyses and evaluations read runs that the page trains")
