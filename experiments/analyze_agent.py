@@ -213,10 +213,10 @@ def main(argv=None):
     args = dqn_racer.Args(**given)
     try:
         dqn_racer.validate(args)
-        for name in ("max_points", "saliency_frames"):
-            if getattr(known, name) <= 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be > 0, got "
-                                 f"{getattr(known, name)}")
+        if known.max_points < MIN_TSNE_STATES:
+            raise ValueError(f"--max-points must be >= {MIN_TSNE_STATES}, got {known.max_points}")
+        if known.saliency_frames <= 0:
+            raise ValueError(f"--saliency-frames must be > 0, got {known.saliency_frames}")
         if known.thumbnails < 0:
             raise ValueError(f"--thumbnails must be >= 0, got {known.thumbnails}")
         weights, saved = dqn_racer.load_weights(known.checkpoint)

@@ -141,7 +141,7 @@ def test_bad_options_name_the_problem(tmp_path, capsys):
     assert exit.value.code == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         analyze_agent.main([str(tmp_path / "none.pt"), "--out", "x", "--max-points", "0"])
-    assert "--max-points must be > 0, got 0" in capsys.readouterr().err
+    assert "--max-points must be >= 5, got 0" in capsys.readouterr().err
 
 
 def test_experiments_readme_commands_parse_and_use_trained_runs(dqn):
