@@ -41,16 +41,25 @@ def action_index(env, left, right):
     return env.unwrapped.action_keys.index((left, right, True, False))
 
 
-def scripted_policy(state, env):
+def bend_target(env):
+    """scripted_target_x for the env's player right now."""
     sim_env = env.unwrapped
-    player = sim_env.player
-    segment = int((player.position + PLAYER_Z) // SEGMENT_LENGTH)
-    target = scripted_target_x(sim_env.track.curve, segment)
-    if player.x < target - DEAD_BAND:
-        return action_index(env, False, True), None
-    if player.x > target + DEAD_BAND:
-        return action_index(env, True, False), None
-    return action_index(env, False, False), None
+    segment = int((sim_env.player.position + PLAYER_Z) // SEGMENT_LENGTH)
+    return scripted_target_x(sim_env.track.curve, segment)
+
+
+def steer_toward(env, target):
+    """The action that moves the player toward lateral position `target` (with the dead band)."""
+    x = env.unwrapped.player.x
+    if x < target - DEAD_BAND:
+        return action_index(env, False, True)
+    if x > target + DEAD_BAND:
+        return action_index(env, True, False)
+    return action_index(env, False, False)
+
+
+def scripted_policy(state, env):
+    return steer_toward(env, bend_target(env)), None
 
 
 def main(argv=None):

@@ -6,13 +6,14 @@
     python tools/make_screenshot.py --seed 3 --steps 150 --gif-steps 40
 
 Both views come from one RacerTraffic-v0 episode ("v4" track, 200 cars, roadside sprites)
-driven by a simple look-ahead driver: it steers toward the inside of the coming bends (a lateral
-target proportional to the mean curve of the next 20 segments), swerves round cars close ahead
-and keeps the throttle down. The stills are the last step's frames.
+driven by the scripted look-ahead driver of experiments/baselines.py (it steers toward the
+inside of the coming bends and keeps the throttle down), which here also swerves round cars
+close ahead. The stills are the last step's frames.
 """
 import argparse
 import io
 import pathlib
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -21,29 +22,28 @@ from PIL import Image
 import sim  # noqa: F401  (registers the environments)
 from sim.track import PLAYER_Z, SEGMENT_LENGTH
 
-DOCS = pathlib.Path(__file__).resolve().parents[1] / "docs"
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+import baselines  # noqa: E402  (the scripted look-ahead driver)
+
+DOCS = ROOT / "docs"
 GIF_LIMIT = 1_000_000  # bytes
 
 
 def look_ahead_action(env):
-    """3-action driver (0 faster+left, 1 faster+right, 2 faster): aim for the inside of the
-    bends ahead, and for the other side of the road when a car is close ahead."""
+    """The baselines' scripted driver (inside of the bends ahead), plus: aim for the other side
+    of the road when a car is close ahead."""
     game = env.unwrapped
     track, player, traffic = game.track, game.player, game.traffic
-    segment = int(player.position // SEGMENT_LENGTH) + 4
-    ahead = track.curve[(segment + np.arange(20)) % track.n_segments].mean()
-    target = float(np.clip(0.15 * ahead, -0.6, 0.6))
+    target = baselines.bend_target(env)
     if traffic is not None and len(traffic.z):
         gap = (traffic.z - player.position - PLAYER_Z) % track.length
-        close = np.flatnonzero((gap < 15 * SEGMENT_LENGTH) & (np.abs(traffic.offset - target) < 0.5))
+        close = np.flatnonzero((gap < 15 * SEGMENT_LENGTH)
+                               & (np.abs(traffic.offset - target) < 0.5))
         if len(close):
             nearest = traffic.offset[close[np.argmin(gap[close])]]
             target = nearest - 0.6 if nearest > 0 else nearest + 0.6
-    if player.x < target - 0.05:
-        return 1
-    if player.x > target + 0.05:
-        return 0
-    return 2
+    return baselines.steer_toward(env, target)
 
 
 def drive(seed, steps, gif_steps):
