@@ -451,12 +451,12 @@ def importance_weights(ranks, alpha, beta):
 class PrioritizedReplay(UniformReplay):
     """Rank-based prioritized replay (Schaul et al. 2016, appendix B2) with replay_ext's heap.
 
-    Heap ids are ring slots. A new transition gets the current maximum priority (so it is replayed
-    at least once); after each update its priority becomes |TD error| of eq. (6). A slot that no
-    longer holds a complete transition (an episode's first frame, or a frame whose predecessor
-    was overwritten) is found when it is sampled: its priority is set to 0, which moves it to the
-    bottom of the heap, and the batch is drawn again. The heap returns the ranks it drew;
-    importance_weights turns them into the batch's weights.
+    Heap ids are ring slots. A new transition gets the current maximum priority (so it ranks at
+    the top and is soon replayed); after each update its priority becomes |TD error| of eq. (6).
+    A slot that no longer holds a complete transition (an episode's first frame, or a frame
+    whose predecessor was overwritten) is found when it is sampled: its priority is set to 0,
+    which moves it to the bottom of the heap, and the batch is drawn again. The heap returns the
+    ranks it drew; importance_weights turns them into the batch's weights.
     """
 
     def __init__(self, capacity, frame_shape, history, seed, alpha, batch_size):
