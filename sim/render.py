@@ -73,6 +73,11 @@ PLAYER_KINDS = tuple(tuple(KIND[f"PLAYER_{'UPHILL_' if uphill else ''}{turn}"]
 # draw-order slots inside one segment: cars, then roadside sprites, then the player (spec A8.6)
 CAR_SLOT, SPRITE_SLOT, PLAYER_SLOT = 0, 1 << 20, 1 << 21
 SEGMENT_SLOTS = 1 << 22
+# Rows of an instance table (sprites and cars, one column each; float64 holds every value
+# exactly): unwrapped segment, place in it (0 at p1), box per unit of scale (left x, top y
+# relative to the projected point, width, height), source width, atlas kind * depth, and the
+# drawing order key (ascending = drawn later: farther segments first, then the slot).
+SEGMENT, PERCENT, BOX, SOURCE_W, KIND_BASE, ORDER = 0, 1, slice(2, 6), 6, 7, 8
 SOURCE_MASK = (1 << 32) - 1  # the atlas index in a packed sample key
 
 
@@ -317,7 +322,6 @@ class SpriteAtlas:
                                     dtype=np.int64).ravel()
         self.base = pad(base)
         self.size = np.stack((pad(widths), pad(heights)))  # (2, kinds * depth)
-        self.max_level = np.array(counts, dtype=np.int64) - 1
         self.source_w = np.array([SPRITE_SIZES[name][0] for name in SPRITE_NAMES], dtype=np.float64)
         self.source_h = np.array([SPRITE_SIZES[name][1] for name in SPRITE_NAMES], dtype=np.float64)
 
@@ -370,8 +374,10 @@ class Renderer:
         self.kind_size = np.stack((self.atlas.source_w * (width / 2 * SPRITE_SCALE * ROAD_WIDTH),
                                    self.atlas.source_h * (height * 2 / 3 * SPRITE_SCALE
                                                           * ROAD_WIDTH)))
-        # cars: the same per-kind box, centred on the car (the offset is added per frame)
-        self.car_box = np.stack((-self.kind_size[0] / 2, -self.kind_size[1], *self.kind_size))
+        # cars: an instance table by kind, the box centred on the car (the offset is added
+        # per frame)
+        self.car_table = self._instance_table(np.arange(len(SPRITE_NAMES)), CAR_SLOT)
+        self.car_table[BOX] = (-self.kind_size[0] / 2, -self.kind_size[1], *self.kind_size)
         self._prepare_roadside(track)
         self.screen_limit = np.array([[width], [height]])  # (2, 1) columns, rows
         self.player_cache = {}  # sprite kind -> its opaque pixels at the top of the screen
@@ -410,25 +416,37 @@ class Renderer:
         self._prepare_roadside(track)
 
     def _prepare_roadside(self, track):
-        """Roadside sprites by unwrapped segment 0..N+D-1 (the first D segments' sprites are
-        repeated after the last), so those of segments base+1..base+D-1 are one slice."""
+        """The roadside sprites of unwrapped segments 0..N+D-1 (the first D segments' sprites
+        are repeated after the last) as an instance table in drawing order (segment descending,
+        placement order within one), so those of segments base+1..base+D-1 are one slice that
+        is already in drawing order: columns nearer_from[base + D]:nearer_from[base + 1]."""
         n, m = track.n_segments, len(track.sprite_kind)
-        segment = np.arange(n).repeat(np.diff(track.sprite_start))
         repeated = int(track.sprite_start[DRAW_DISTANCE])
-        self.sprite_start = np.concatenate([track.sprite_start,
-                                            track.sprite_start[1:DRAW_DISTANCE + 1] + m])
-        self.sprite_segment = np.concatenate([segment, segment[:repeated] + n])
         again = lambda a: np.concatenate([a, a[:repeated]])
+        start = np.concatenate([track.sprite_start, track.sprite_start[1:DRAW_DISTANCE + 1] + m])
+        segment = np.arange(n + DRAW_DISTANCE).repeat(np.diff(start))
+        rank = np.arange(len(segment)) - start[segment]
         kind = again(track.sprite_kind.astype(np.int64))
         offset = again(track.sprite_offset)
-        self.sprite_kind = kind
         width, height = self.kind_size.take(kind, axis=1)
-        # left x and top y relative to the segment's projected point, width and height, all per
-        # unit of scale; a sprite extends left of its point when its offset is negative
-        self.sprite_box = np.stack((offset * ROAD_WIDTH * self.width / 2
-                                    - width * (offset < 0), -height, width, height))
-        rank = np.arange(m) - track.sprite_start[segment]
-        self.sprite_order = SPRITE_SLOT + again(rank)
+        # a sprite extends left of its point when its offset is negative
+        box = np.stack((offset * ROAD_WIDTH * self.width / 2 - width * (offset < 0), -height,
+                        width, height))
+        table = self._instance_table(kind, SPRITE_SLOT + rank)
+        table[SEGMENT], table[PERCENT], table[BOX] = segment, 0.0, box
+        table[ORDER] -= segment * SEGMENT_SLOTS
+        draw = np.argsort(-segment, kind="stable")  # stable: placement order within a segment
+        self.sprite_table = table[:, draw]
+        self.nearer_from = len(segment) - start  # sprites of segments >= s come before it
+
+    def _instance_table(self, kind, slot):
+        """An instance table for sprites of `kind` with their kind's columns and order slot
+        filled in (segment, percent and box still to fill; ORDER still lacks the segment)."""
+        table = np.zeros((ORDER + 1, len(kind)))
+        table[SOURCE_W] = self.atlas.source_w.take(kind)
+        table[KIND_BASE] = kind * self.atlas.depth
+        table[ORDER] = slot
+        return table
 
     # --- passes ---
     def _background(self, player, player_y, out):
@@ -472,66 +490,39 @@ class Renderer:
             rows = slice(first, last + 1)
         out[rows] = colours.ravel().repeat(runs.ravel()).reshape(-1, self.width)
 
-    def _instances(self, proj, drawn, drawn_maxy, traffic):
-        """Every roadside sprite and car on segments n = 1..D-1 as arrays: kind, geometry
-        (5, I) rows left x, top y, width, height, clip row, and draw priority (higher = drawn
-        later = nearer); None if there are none.
-        n = 0 never gets its sprites or cars drawn (spec A12.5)."""
-        rows = slice(self.sprite_start[proj.base + 1], self.sprite_start[proj.base + DRAW_DISTANCE])
-        n_sprites = rows.stop - rows.start
-        n_cars = 0
-        if traffic is not None and len(traffic.z):
-            # z of segments base+1..base+D-1 (mod N): comparisons with whole segments' z are
-            # exactly the floored segment index's, and cheaper
-            z, length = traffic.z, self.road.length
-            near_z = (proj.base + 1) * SEGMENT_LENGTH
-            far_z = (proj.base + DRAW_DISTANCE) * SEGMENT_LENGTH
-            if far_z <= length:
-                ahead = (z >= near_z) & (z < far_z)
-            else:
-                ahead = (z >= near_z) | (z < far_z - length)
-            cars = ahead.nonzero()[0]
-            n_cars = len(cars)
-        total = n_sprites + n_cars
-        if not total:
-            return None
-        geometry = np.empty((5, total))
-        box = geometry[:4]
-        n = np.empty(total, dtype=np.int64)
-        order = np.empty(total, dtype=np.int64)
-        if n_sprites:
-            part = slice(0, n_sprites)
-            n[part] = sprite_n = self.sprite_segment[rows] - proj.base
-            scale, near_x, near_y = proj.screen[:3, 0].take(sprite_n, axis=1)  # at p1
-            np.multiply(self.sprite_box[:, rows], scale, out=box[:, part])
-            box[0, part] += near_x
-            box[1, part] += near_y
-            kind = self.sprite_kind[rows]
-            order[part] = self.sprite_order[rows]
-        if n_cars:
-            part = slice(n_sprites, total)
-            car_n = (z.take(cars) // SEGMENT_LENGTH).astype(np.int64)
-            car_n -= proj.base
-            if far_z > length:
-                car_n %= self.road.n_segments
-            n[part] = car_n
-            car_kind = traffic.kind.take(cars)
-            kind = np.concatenate((kind, car_kind)) if n_sprites else car_kind.astype(np.int64)
-            near, far = proj.screen[:3].take(car_n, axis=2).transpose(1, 0, 2)
-            percent = traffic.z.take(cars) % SEGMENT_LENGTH
-            percent /= SEGMENT_LENGTH
-            far -= near
-            far *= percent
-            scale, car_x, car_y = far + near  # interpolated between p1 and p2
-            car_box = self.car_box.take(car_kind, axis=1)
-            car_box[0] += traffic.offset.take(cars) * (ROAD_WIDTH * self.width / 2)
-            np.multiply(car_box, scale, out=box[:, part])
-            box[0, part] += car_x
-            box[1, part] += car_y
-            np.add(cars, CAR_SLOT, out=order[part])
-        geometry[4] = segment_clip(drawn, drawn_maxy, self.height, n)
-        order += (DRAW_DISTANCE - n) * SEGMENT_SLOTS
-        return kind, geometry, order
+    def _instances(self, proj, traffic):
+        """The instance table of every roadside sprite and car on segments n = 1..D-1, in
+        drawing order; None if there are none. n = 0 never gets its sprites or cars drawn
+        (spec A12.5)."""
+        table = self.sprite_table[:, self.nearer_from[proj.base + DRAW_DISTANCE]:
+                                  self.nearer_from[proj.base + 1]]
+        if traffic is None or not len(traffic.z):
+            return table if table.shape[1] else None
+        # z of segments base+1..base+D-1 (mod N): comparisons with whole segments' z are
+        # exactly the floored segment index's, and cheaper
+        z, length = traffic.z, self.road.length
+        near_z = (proj.base + 1) * SEGMENT_LENGTH
+        far_z = (proj.base + DRAW_DISTANCE) * SEGMENT_LENGTH
+        if far_z <= length:
+            ahead = (z >= near_z) & (z < far_z)
+        else:
+            ahead = (z >= near_z) | (z < far_z - length)
+        cars = ahead.nonzero()[0]
+        if not len(cars):
+            return table if table.shape[1] else None
+        car_z = z.take(cars)
+        kind = traffic.kind.take(cars)
+        car_table = self.car_table.take(kind, axis=1)
+        segment = car_table[SEGMENT]
+        np.floor_divide(car_z, SEGMENT_LENGTH, out=segment)
+        if far_z > length:  # cars past the lap end belong to the repeated segments
+            segment += (segment <= proj.base) * self.road.n_segments
+        np.remainder(car_z, SEGMENT_LENGTH, out=car_table[PERCENT])
+        car_table[PERCENT] /= SEGMENT_LENGTH
+        car_table[BOX.start] += traffic.offset.take(cars) * (ROAD_WIDTH * self.width / 2)
+        car_table[ORDER] += cars - segment * SEGMENT_SLOTS
+        table = np.concatenate((table, car_table), axis=1)
+        return table.take(table[ORDER].argsort(), axis=1)
 
     def _player_pose(self, proj, player):
         """The player's sprite kind: turning while moving, uphill when its segment climbs."""
@@ -553,8 +544,9 @@ class Renderer:
         if kind not in self.player_cache:
             w, h = self.kind_size[:, kind] * PLAYER_SCALE
             rows = math.ceil(h - 0.5)
-            _, key = self._sample(np.array([kind]), np.array([[(self.width - w) / 2], [0.0]]),
-                                  np.array([[w], [h]]), np.array([np.inf]), rows)
+            _, key = self._sample(np.array([[(self.width - w) / 2], [0.0], [w], [h]]),
+                                  np.array([np.inf]), self.atlas.source_w[[kind]],
+                                  np.array([kind * self.atlas.depth]), rows)
             pixel, source = key >> 32, key & SOURCE_MASK
             opaque = self.atlas.opaque[source]
             row_start = np.searchsorted(pixel[opaque] // self.width, np.arange(rows + 1))
@@ -563,16 +555,18 @@ class Renderer:
         top = math.floor(bottom - rows + 0.5)
         first = row_start[min(max(-top, 0), rows)]  # only the rows on screen
         last = row_start[min(max(self.height - top, 0), rows)]
-        priority = (DRAW_DISTANCE - n) * SEGMENT_SLOTS + PLAYER_SLOT
-        return priority, pixel[first:last] + top * self.width, source[first:last]
+        order = PLAYER_SLOT - (proj.base + n) * SEGMENT_SLOTS  # an instance table ORDER
+        return order, pixel[first:last] + top * self.width, source[first:last]
 
-    def _sample(self, kind, origin, size, clip, screen_rows):
-        """Nearest-neighbour sampling of instances: origin (2, I) left x and top y, size (2, I)
-        width and height, clip (I,) bottom clip row, on the first `screen_rows` rows of the
-        screen; a pixel is covered when its centre is inside. Returns (pixels per instance,
-        key) with key = pixel index << 32 | atlas index for every covered pixel, grouped by
-        instance in order (one packed array halves the gathers of the pixel expansion)."""
+    def _sample(self, box, clip, source_w, kind_base, screen_rows):
+        """Nearest-neighbour sampling of instances: box (4, I) left x, top y, width and height
+        on screen, clip (I,) bottom clip row, source_w and kind_base (I,) their kind's source
+        width and atlas kind * depth, on the first `screen_rows` rows of the screen; a pixel
+        is covered when its centre is inside. Returns (pixels per instance, key) with key =
+        pixel index << 32 | atlas index for every covered pixel, grouped by instance in order
+        (one packed array halves the gathers of the pixel expansion)."""
         atlas = self.atlas
+        origin, size = box[:2], box[2:]
         first = np.ceil(origin - 0.5)
         np.maximum(first, 0, out=first)
         end = origin + size
@@ -586,9 +580,10 @@ class Renderer:
         count = end.astype(np.int64)
         first = first.astype(np.int64)
         # mip level: the smallest reduction still at least as wide as the drawn sprite
-        level = np.log2(np.maximum(atlas.source_w[kind] / size[0], 1.0)).astype(np.int64)
-        np.minimum(level, atlas.max_level[kind], out=level)
-        level += kind * atlas.depth
+        # (a kind's levels past its last repeat the last one in the atlas tables)
+        level = np.log2(np.maximum(source_w / size[0], 1.0)).astype(np.int64)
+        np.minimum(level, atlas.depth - 1, out=level)
+        level += kind_base
         level_size = atlas.size.take(level, axis=1)  # (2, I) width, height of the sampled bitmap
         # every covered column then every covered row, with its source column / source row;
         # the scale is separable, so a pixel's source is its source row start + source column
@@ -596,7 +591,7 @@ class Renderer:
         sampled = ((value + 0.5 - origin.ravel()[of]) * (level_size / size).ravel()[of])
         sampled = sampled.astype(np.int64)
         np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
-        n_instances, n_columns = len(kind), int(np.add.reduce(count[0]))
+        n_instances, n_columns = len(clip), int(np.add.reduce(count[0]))
         column_key = value[:n_columns] << 32
         column_key += sampled[:n_columns]
         row_of = of[n_columns:] - n_instances
@@ -614,22 +609,31 @@ class Renderer:
         key += column_key.take(column)
         return pixels, key
 
-    def _sprites(self, instances, player_pixels, out):
-        """Draw sprites, cars and the player back to front (the game's order: priority
-        ascending) with one assignment; alpha is binary, so this is exactly its painting."""
+    def _sprites(self, proj, drawn, drawn_maxy, table, player_pixels, out):
+        """Draw the instance table (in drawing order) and the player back to front (the
+        game's order) with one assignment; alpha is binary, so this is exactly its painting."""
         flat = out.reshape(-1)
         colour = self.atlas.colour
-        priority, player_pixel, player_source = player_pixels
-        if instances is None:
+        player_order, player_pixel, player_source = player_pixels
+        if table is None:
             flat[player_pixel] = colour.take(player_source)
             return
-        kind, geometry, order = instances
-        keep = order.argsort(kind="stable")  # drawing order
-        geometry = geometry.take(keep, axis=1)
-        count, key = self._sample(kind.take(keep), geometry[:2], geometry[2:4], geometry[4],
+        n = (table[SEGMENT] - proj.base).astype(np.int64)
+        # scale, x and y at p1 and p2 of each instance's segment, interpolated at its percent
+        # (roadside sprites stand at p1: percent 0 gives p1's values exactly)
+        ends = proj.screen[:3].reshape(6, -1).take(n, axis=1)
+        near, point = ends[0::2], ends[1::2]
+        point -= near
+        point *= table[PERCENT]
+        point += near
+        box = table[BOX] * point[0]
+        box[0] += point[1]
+        box[1] += point[2]
+        count, key = self._sample(box, segment_clip(drawn, drawn_maxy, self.height, n),
+                                  table[SOURCE_W], table[KIND_BASE].astype(np.int64),
                                   self.height)
         # the player goes between the instances drawn before and after it
-        first_after = np.add.reduce(count[:order.take(keep).searchsorted(priority)])
+        first_after = np.add.reduce(count[:table[ORDER].searchsorted(player_order)])
         player_last = first_after == len(key)  # the usual case: nothing nearer covers a pixel
         if not player_last:
             key = np.concatenate([key[:first_after], player_pixel << 32 | player_source,
@@ -660,7 +664,7 @@ class Renderer:
         pixels = self.frame_pixels
         self._background(player, proj.player_y, pixels)  # road rows are painted over whole
         self._road(proj, row_owner, pixels)
-        self._sprites(self._instances(proj, drawn, drawn_maxy, traffic),
+        self._sprites(proj, drawn, drawn_maxy, self._instances(proj, traffic),
                       self._player_pixels(proj, player), pixels)
         frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
         for channel in range(3):  # three plain copies beat one strided copyto by 3x
