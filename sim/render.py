@@ -98,6 +98,7 @@ def _run_colours():
 
 
 RUN_COLOURS = _run_colours()
+RUN_COLOURS_FLAT = RUN_COLOURS.reshape(-1, len(RUNS))
 SKY_PIXEL = pack(SKY)
 
 
@@ -484,7 +485,10 @@ class Renderer:
         if not len(rows):
             return
         runs = road_runs(centre, half_width, self.width)
-        colours = RUN_COLOURS[n, self.road.color[proj.base + n]]
+        # (n, band) -> row n * 4 + band of the flat table: one take beats 2-D fancy indexing
+        band = self.road.color.take(n + proj.base)
+        band += n * 4
+        colours = RUN_COLOURS_FLAT.take(band, axis=0)
         first, last = rows[0], rows[-1]
         if last - first + 1 == len(rows):  # the usual case: one block of rows (a plain slice)
             rows = slice(first, last + 1)
