@@ -68,6 +68,15 @@ def _check_positive_int(name, value, allow_none=False, allow_zero=False):
                          f"got {value!r}")
 
 
+def _check_start_position(value):
+    if value == "random" and isinstance(value, str):
+        return
+    if (not isinstance(value, (int, float, np.floating)) or isinstance(value, bool)
+            or not 0 <= value < 1):
+        raise ValueError(f"start_position must be 'random' or a fraction of the lap in [0, 1), "
+                         f"got {value!r}")
+
+
 class RacerEnv(gym.Env):
     """JavaScript Racer (pseudo-3D, OutRun-style) driven from pixels, as in the CS231n paper.
 
@@ -95,8 +104,12 @@ class RacerEnv(gym.Env):
     reward_fn(telemetry) -> float. On a terminal step the reward is the terminal frame's alone.
 
     ## Starting State
-    Position 0, speed 0, x 0, with the throttle held for 5 frames (the page's first post),
-    then random_start_steps uniformly random actions from np_random. With sprites and traffic,
+    Position 0 (the start line), speed 0, x 0, with the throttle held for 5 frames (the page's
+    first post), then random_start_steps uniformly random actions from np_random.
+    start_position="random" instead starts at the beginning of a segment drawn uniformly from
+    np_random (also at speed 0; for training on every part of the lap, "exploring starts"),
+    and a number in [0, 1) starts at that fraction of the lap. turns_completed counts the curve
+    sections passed since the start; lap counts crossings of the start line. With sprites and traffic,
     roadside sprites and cars are re-drawn from np_random at every reset.
 
     ## Episode End
@@ -109,7 +122,8 @@ class RacerEnv(gym.Env):
     traffic (number of cars), sprites (v4 roadside sprites), obs_mode ("rgb"/"gray"),
     obs_width, obs_height, action_set, reward, reward_fn, reward_reduce ("mean"/"sum"),
     x_bound (terminal |x|, road edge = 1), max_steps, max_laps, random_start_steps,
-    render_mode (None or "rgb_array": render() gives the render_height x render_width human
+    start_position (0.0 = the start line, a fraction of the lap, or "random"; also a reset
+    option, like random_start_steps), render_mode (None or "rgb_array": render() gives the render_height x render_width human
     view with HUD).
     """
 
@@ -119,7 +133,7 @@ class RacerEnv(gym.Env):
                  obs_mode="rgb", obs_width=84, obs_height=84,
                  action_set="3", reward="R2", reward_fn=None, reward_reduce="mean",
                  x_bound=0.8, max_steps=None, max_laps=None, random_start_steps=0,
-                 render_mode=None, render_width=480, render_height=360):
+                 start_position=0.0, render_mode=None, render_width=480, render_height=360):
         if track not in TRACK_NAMES:
             raise ValueError(f"unknown track {track!r}; expected one of {TRACK_NAMES}")
         if obs_mode not in OBS_MODES:
@@ -144,6 +158,7 @@ class RacerEnv(gym.Env):
         _check_positive_int("max_steps", max_steps, allow_none=True)
         _check_positive_int("max_laps", max_laps, allow_none=True)
         _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
+        _check_start_position(start_position)
 
         self.road = (random_track(0 if track_seed is None else track_seed) if track == "random"
                      else make_track(track))
@@ -161,6 +176,7 @@ class RacerEnv(gym.Env):
         self.max_steps = max_steps
         self.max_laps = max_laps
         self.random_start_steps = int(random_start_steps)
+        self.start_position = start_position
         self.render_mode = render_mode
 
         self.action_space = spaces.Discrete(len(self.action_keys))
@@ -179,13 +195,17 @@ class RacerEnv(gym.Env):
         if options and "random_start_steps" in options:
             random_start_steps = options["random_start_steps"]
             _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
+        start_position = self.start_position
+        if options and "start_position" in options:
+            start_position = options["start_position"]
+            _check_start_position(start_position)
         if self.sprites:
             self.track = with_sprites(self.road, self.np_random)
             for renderer in (self._obs_renderer, self._human_renderer):
                 if renderer is not None:  # same road: keep its prepared arrays
                     renderer.set_sprites(self.track)
         for _ in range(100):
-            if self._start_episode(random_start_steps):
+            if self._start_episode(random_start_steps, start_position):
                 break
         else:
             raise RuntimeError(f"random_start_steps={random_start_steps} ended the episode in "
@@ -212,14 +232,17 @@ class RacerEnv(gym.Env):
         return self._human_renderer.render(self.player, self.traffic)
 
     # --- internals ---
-    def _start_episode(self, random_start_steps):
+    def _start_episode(self, random_start_steps, start_position):
         """Set up a fresh episode; False if the random start ended it."""
-        self.player = PlayerState()
+        if start_position == "random":
+            start_position = self.np_random.integers(self.track.n_segments) / self.track.n_segments
+        self.player = PlayerState(position=start_position * self.track.length)
         self.traffic = (make_traffic(self.track, self.np_random, self.n_cars)
                         if self.n_cars else None)
         self.steps = 0
         self._wraps = 0
         self._turns = 0
+        self._turns_before_start = self._turns_passed(self._player_segment())
         for _ in range(START_FRAMES):
             self._frame(START_KEYS)
         self._telemetry = self._frame_telemetry(None)
@@ -274,16 +297,25 @@ class RacerEnv(gym.Env):
             "progress": p.position / self.track.length,
         }
 
+    def _player_segment(self):
+        """The player's segment counted from the start line, laps included (not wrapped)."""
+        return int((self._wraps * self.track.length + self.player.position + PLAYER_Z)
+                   // SEGMENT_LENGTH)
+
+    def _turns_passed(self, segment):
+        """Curve sections passed from the start line to this unwrapped segment: a turn counts
+        once the segment is past the section's last segment."""
+        n = self.track.n_segments
+        return (segment // n) * len(self._section_ends) + bisect.bisect_right(
+            self._section_ends, segment % n)
+
     def _info(self, telemetry):
         p = self.player
-        n = self.track.n_segments
-        segment = int((self._wraps * self.track.length + p.position + PLAYER_Z) // SEGMENT_LENGTH)
-        # a turn counts once the player's segment is past the section's last segment
-        turns = (segment // n) * len(self._section_ends) + bisect.bisect_right(
-            self._section_ends, segment % n)
+        segment = self._player_segment()
+        turns = self._turns_passed(segment) - self._turns_before_start
         self._turns = max(self._turns, turns)  # a collision can put the car back a little
         info = dict(telemetry)
-        info.update(lap=p.lap, lap_time=p.lap_time, segment=segment % n,
+        info.update(lap=p.lap, lap_time=p.lap_time, segment=segment % self.track.n_segments,
                     turns_completed=self._turns, distance=p.distance)
         return info
 

@@ -172,6 +172,44 @@ def test_random_start_steps():
     assert from_ctor == started
 
 
+def test_start_position():
+    """A fraction of the lap puts the camera there; "random" draws a segment from np_random, so the
+    same seed gives the same start; turns are counted from the start, not from the line."""
+    env = gym.make("Racer-v0", track="easy")
+    track = env.unwrapped.track
+    _, line = env.reset(seed=3)
+    _, half = env.reset(seed=3, options={"start_position": 0.5})
+    assert env.unwrapped.player.position == pytest.approx(0.5 * track.length + line["distance"])
+    assert half["turns_completed"] == 0
+    # on the easy track the second (last) curve section ends after mid-lap: one turn to go
+    assert track.sections[0][0] + track.sections[0][1] < track.n_segments / 2
+    assert track.sections[1][0] + track.sections[1][1] > track.n_segments / 2
+    truncated = terminated = False
+    info = half
+    while not (terminated or truncated) and info["lap"] == 0:  # the centring driver, to the line
+        action = LEFT if info["x"] > 0.1 else RIGHT if info["x"] < -0.1 else FASTER
+        _, _, terminated, truncated, info = env.step(action)
+    assert not terminated and info["turns_completed"] == 1
+    starts = set()
+    for seed in range(5):
+        _, first = env.reset(seed=seed, options={"start_position": "random"})
+        _, again = env.reset(seed=seed, options={"start_position": "random"})
+        assert first == again and first["turns_completed"] == 0
+        starts.add(first["segment"])
+    assert len(starts) == 5  # 5 draws out of 375 segments
+    ctor = gym.make("Racer-v0", track="easy", start_position="random")
+    assert ctor.reset(seed=4)[1] == env.reset(seed=4, options={"start_position": "random"})[1]
+
+
+@pytest.mark.parametrize("value", [1.0, -0.1, "middle", True, None])
+def test_bad_start_position_raises_value_error(value):
+    with pytest.raises(ValueError, match="start_position"):
+        sim.RacerEnv(start_position=value)
+    env = sim.RacerEnv()
+    with pytest.raises(ValueError, match="start_position"):
+        env.reset(seed=0, options={"start_position": value})
+
+
 def test_truncation_on_max_steps_and_max_laps():
     env = gym.make("Racer-v0", track="straight", max_steps=3)
     env.reset(seed=0)
