@@ -422,23 +422,25 @@ class Renderer:
         placement order within one), so those of segments base+1..base+D-1 are one slice that
         is already in drawing order: columns nearer_from[base + D]:nearer_from[base + 1]."""
         n, m = track.n_segments, len(track.sprite_kind)
-        repeated = int(track.sprite_start[DRAW_DISTANCE])
-        again = lambda a: np.concatenate([a, a[:repeated]])
         start = np.concatenate([track.sprite_start, track.sprite_start[1:DRAW_DISTANCE + 1] + m])
+        self.nearer_from = start[-1] - start  # how many sprites are on segments >= s
         segment = np.arange(n + DRAW_DISTANCE).repeat(np.diff(start))
-        rank = np.arange(len(segment)) - start[segment]
-        kind = again(track.sprite_kind.astype(np.int64))
-        offset = again(track.sprite_offset)
+        rank = np.arange(len(segment)) - start.take(segment)
+        # where each sprite goes in drawing order: after the sprites of farther segments
+        draw = np.empty_like(segment)
+        draw[self.nearer_from.take(segment + 1) + rank] = np.arange(len(segment))
+        segment, rank = segment.take(draw), rank.take(draw)
+        draw -= (draw >= m) * m  # the repeated sprites are the first ones again
+        kind = track.sprite_kind.astype(np.int64).take(draw)
+        offset = track.sprite_offset.take(draw)
         width, height = self.kind_size.take(kind, axis=1)
         # a sprite extends left of its point when its offset is negative
-        box = np.stack((offset * ROAD_WIDTH * self.width / 2 - width * (offset < 0), -height,
-                        width, height))
         table = self._instance_table(kind, SPRITE_SLOT + rank)
-        table[SEGMENT], table[PERCENT], table[BOX] = segment, 0.0, box
+        table[SEGMENT], table[PERCENT] = segment, 0.0
+        table[BOX] = (offset * ROAD_WIDTH * self.width / 2 - width * (offset < 0), -height,
+                      width, height)
         table[ORDER] -= segment * SEGMENT_SLOTS
-        draw = np.argsort(-segment, kind="stable")  # stable: placement order within a segment
-        self.sprite_table = table[:, draw]
-        self.nearer_from = len(segment) - start  # sprites of segments >= s come before it
+        self.sprite_table = table
 
     def _instance_table(self, kind, slot):
         """An instance table for sprites of `kind` with their kind's columns and order slot
