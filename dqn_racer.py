@@ -25,6 +25,7 @@ import os
 import pickle
 import random
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -66,12 +67,13 @@ class Args:
     device: str = arg("auto", "torch device: auto (cuda if available), cpu or cuda",
                       ["auto", "cpu", "cuda"])
     threads: int = arg(0, "torch CPU threads (0: one per core)")
-    total_steps: int = arg(300_000, "agent steps to train for (one agent step = 4 game frames)")
-    checkpoint_every: int = arg(50_000, "save a checkpoint every this many agent steps")
+    total_steps: int = arg(200_000, "agent steps to train for (one agent step = 4 game frames)")
+    checkpoint_every: int = arg(25_000, "save a checkpoint every this many agent steps")
     tensorboard: bool = arg(False, "also write TensorBoard scalars (needs the tensorboard package)")
     resume: str = arg("", "continue the stopped run in this folder (runs/<name>) exactly")
     # environment
     track: str = arg("v2", "track", ["v2", "v4", "easy", "straight", "random"])
+    track_seed: int = arg(0, "layout of --track random (each seed gives another track)")
     traffic: int = arg(0, "number of traffic cars (RacerTraffic-v0: --track v4 --traffic 200 "
                        "--sprites)")
     sprites: bool = arg(False, "roadside sprites (trees, billboards) that end an episode when hit")
@@ -83,7 +85,10 @@ class Args:
     obs_size: int = arg(84, "observation width and height in pixels (the paper: 84)")
     history: int = arg(1, "frames stacked into one state (the paper: 4 with gray, then 1 with rgb)",
                        [1, 4])
-    x_bound: float = arg(0.8, "the episode ends when |x| exceeds this (road edges at +-1)")
+    train_start: str = arg("random", "where training episodes start: random (a random segment of "
+                           "the lap) or line (the start line, as the paper)", ["random", "line"])
+    x_bound: float = arg(1.0, "the episode ends when |x| exceeds this: 1.0 = off the road "
+                         "(road edges at +-1; the paper's code: 0.8)")
     max_episode_steps: int = arg(5_000, "truncate an episode after this many agent steps "
                                  "(the paper had no limit; truncation bootstraps, see (3))")
     # Q-learning (eqs. 1-6)
@@ -105,11 +110,11 @@ class Args:
     learning_starts: int = arg(20_000, "uniformly random steps that fill the replay before "
                                "learning (the paper: 50,000)")
     train_frequency: int = arg(4, "one gradient update every this many agent steps")
-    target_period: int = arg(2_000, "copy the online net to the target net every this many "
+    target_period: int = arg(250, "copy the online net to the target net every this many "
                              "gradient updates, C (the paper: 10,000)")
     eps_start: float = arg(1.0, "exploration epsilon at step 0")
-    eps_end: float = arg(0.05, "final exploration epsilon (the paper: 0.1)")
-    eps_decay_steps: int = arg(150_000, "agent steps over which epsilon falls linearly "
+    eps_end: float = arg(0.01, "final exploration epsilon (the paper: 0.1)")
+    eps_decay_steps: int = arg(50_000, "agent steps over which epsilon falls linearly "
                                "(the paper: 500,000)")
     optimizer: str = arg("rmsprop", "update rule", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)")
@@ -132,6 +137,8 @@ class Args:
 
 # Settings a checkpoint's network depends on; evaluation and --resume must agree with them.
 NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history")
+# The world a run trained in: --eval drives there too unless the command line says otherwise.
+WORLD_KEYS = ("track", "track_seed", "traffic", "sprites", "x_bound")
 # Settings that may change when a run is resumed.
 RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_every", "tensorboard")
 
@@ -152,8 +159,14 @@ def build_parser():
 
 
 def validate(args):
-    """Raise ValueError naming the first bad setting (argparse already checked the choices)."""
+    """Raise ValueError naming the first bad setting."""
     import sim.rewards
+
+    for f in dataclasses.fields(Args):  # argparse checks these too, Args(...) in code does not
+        choices = f.metadata["choices"]
+        if choices is not None and getattr(args, f.name) not in choices:
+            raise ValueError(f"--{f.name.replace('_', '-')} {getattr(args, f.name)!r} is unknown; "
+                             f"choose one of {choices}")
 
     positive = ("obs_size", "total_steps", "checkpoint_every", "max_episode_steps", "replay_size",
                 "batch_size", "train_frequency", "target_period", "eps_decay_steps",
@@ -161,7 +174,7 @@ def validate(args):
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("traffic", "learning_starts", "threads", "random_start_steps", "max_grad_norm"):
+    for name in ("track_seed", "traffic", "learning_starts", "threads", "random_start_steps", "max_grad_norm"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.reward not in sim.rewards.REWARDS:
@@ -576,14 +589,15 @@ def make_optimizer(args, params):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_env(args, render_mode=None, max_laps=None):
+def make_env(args, render_mode=None, max_laps=None, start_position=0.0):
     import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
 
-    return gym.make("Racer-v0", track=args.track, traffic=args.traffic, sprites=args.sprites,
+    return gym.make("Racer-v0", track=args.track, track_seed=args.track_seed,
+                    traffic=args.traffic, sprites=args.sprites,
                     obs_mode=args.obs_mode,
                     obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
                     reward=args.reward, x_bound=args.x_bound, max_steps=args.max_episode_steps,
-                    max_laps=max_laps, render_mode=render_mode)
+                    max_laps=max_laps, start_position=start_position, render_mode=render_mode)
 
 
 def select_device(name):
@@ -662,7 +676,8 @@ class Run:
     """Everything a stopped run needs to continue exactly (see save_resume_state)."""
 
     def __init__(self, args, device):
-        self.env = make_env(args)
+        start_position = "random" if args.train_start == "random" else 0.0
+        self.env = make_env(args, start_position=start_position)
         frame_shape = self.env.observation_space.shape
         self.n_actions = self.env.action_space.n
         self.q_net = make_network(network_config(args), device)
@@ -807,6 +822,7 @@ def episode_row(run, epsilon, steps_per_second):
 
 def train(args):
     """The DQN training loop (Mnih et al. 2015, Algorithm 1) with the options of the paper."""
+    start_clock = time.perf_counter()
     args, run_dir = open_run_dir(args)
     device = select_device(args.device)
     seed_everything(args.seed, device, args.threads)
@@ -917,10 +933,29 @@ def train(args):
         # CPU seconds of this process: less disturbed than wall time on a shared machine
         summary["learning_steps_per_cpu_second"] = steps / max(loop_end[1] - learning_clock[1],
                                                                1e-9)
+    summary["wall_seconds"] = time.perf_counter() - start_clock
+    summary["peak_rss_mb"] = peak_rss_mb()
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
     if stop:
         print(f"interrupted: saved the run at step {run.step}; continue with "
               f"python dqn_racer.py --resume {run_dir}")
+    else:
+        memory = "" if summary["peak_rss_mb"] is None else f", peak memory {summary['peak_rss_mb']:.0f} MiB"
+        print(f"trained {run.step} steps in {summary['wall_seconds'] / 60:.1f} min{memory}; "
+              f"drive it: python dqn_racer.py --eval {os.path.join(run_dir, 'best.pt')}")
     return summary
+
+
+def peak_rss_mb():
+    """Peak resident memory of this process in MiB (None where the resource module is missing,
+    as on Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # bytes on macOS, KiB on Linux
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
 # ---------------------------------------------------------------------------------------------
@@ -994,15 +1029,21 @@ def drive_episodes(args, policy, label):
              "turns_completed": sum(e["turns_completed"] for e in episodes),
              "mean_turns_completed": float(np.mean([e["turns_completed"] for e in episodes])),
              "laps": sum(e["laps"] for e in episodes),
+             "episodes_with_a_lap": sum(e["laps"] >= 1 for e in episodes),
              "crashes": sum(e["crashed"] for e in episodes),
              "distance": float(sum(e["distance"] for e in episodes)),
              "mean_speed": float(np.mean([e["mean_speed"] for e in episodes]))}
+    # crashes (with traffic: collisions, each ends an episode) per lap length driven
+    laps_driven = max(total["distance"], 1.0) / env.unwrapped.track.length
+    total["crashes_per_lap"] = total["crashes"] / laps_driven
     print("total: turns {turns_completed} (mean {mean_turns_completed:.2f}), laps {laps}, "
-          "crashes {crashes}/{episodes}, distance {distance:.0f}, mean speed {mean_speed:.3f} "
-          "of max".format(**total))
+          "a full lap in {episodes_with_a_lap}/{episodes} episodes, crashes {crashes}/{episodes} "
+          "({crashes_per_lap:.2f} per lap driven), distance {distance:.0f}, mean speed "
+          "{mean_speed:.3f} of max".format(**total))
     summary = {"checkpoint": label, "config": network_config(args), "seed": args.seed,
                "random_start_steps": args.random_start_steps, "eval_laps": args.eval_laps,
-               "track": args.track, "traffic": args.traffic, "episodes": episodes, "total": total}
+               "track": args.track, "track_seed": args.track_seed, "traffic": args.traffic,
+               "sprites": args.sprites, "episodes": episodes, "total": total}
     if args.json:
         text = json.dumps(summary, indent=2)
         atomic_write(args.json, lambda f: f.write(text.encode()))
@@ -1029,7 +1070,9 @@ def main(argv=None):
         if args.eval:
             weights, saved = load_weights(args.eval)
             check_compatible(saved, given, f"checkpoint {args.eval!r}")
-            args = dataclasses.replace(args, **{key: saved[key] for key in NETWORK_KEYS})
+            world = {key: value for key, value in saved.get("args", {}).items()
+                     if key in WORLD_KEYS and key not in given}
+            args = dataclasses.replace(args, **world, **{key: saved[key] for key in NETWORK_KEYS})
         elif args.resume:
             args = resume_args(args, given)
     except ValueError as error:

@@ -54,7 +54,12 @@ def test_run_writes_config_metrics_and_checkpoints(dqn, smoke_run):
     assert steps == sorted(steps) and steps[-1] <= 300
     learning = [row for row in rows if row["loss"] != ""]
     assert learning and all(np.isfinite(float(row["mean_q"])) for row in learning)
-    assert float(rows[-1]["epsilon"]) == pytest.approx(0.05), "epsilon ends at --eps-end"
+    assert float(rows[-1]["epsilon"]) == pytest.approx(dqn.Args().eps_end), (
+        "epsilon ends at --eps-end")
+    written = json.loads((run_dir / "summary.json").read_text())
+    assert written["step"] == 300 and written["wall_seconds"] > 0
+    assert written["peak_rss_mb"] is None or written["peak_rss_mb"] > 50, (
+        "summary.json reports the peak memory in MiB (torch alone needs more than 50)")
     weights, saved = dqn.load_weights(str(run_dir / "last.pt"))
     assert saved["obs_size"] == 36 and saved["history"] == 1 and saved["action_set"] == "3"
 
@@ -133,10 +138,24 @@ def test_eval_json_and_gif(dqn, smoke_run, tmp_path, capsys):
         assert {"turns_completed", "laps", "crashed", "distance", "mean_speed"} <= set(episode)
         assert episode["crashed"] or episode["laps"] == 1, (
             "an evaluation episode ends at a crash or after --eval-laps laps")
-    for key in ("turns_completed", "laps", "crashes", "distance", "mean_speed"):
+    for key in ("turns_completed", "laps", "episodes_with_a_lap", "crashes", "crashes_per_lap",
+                "distance", "mean_speed"):
         assert key in saved["total"], f"the JSON total must report {key}"
+    total = saved["total"]
+    assert total["episodes_with_a_lap"] == sum(e["laps"] >= 1 for e in saved["episodes"])
+    lap_length = 375 * 200  # the easy track: 375 segments of 200 units
+    assert total["crashes_per_lap"] == pytest.approx(
+        total["crashes"] / (total["distance"] / lap_length))
     gif = Image.open(gif_path)
     assert gif.n_frames == min(20, saved["episodes"][0]["steps"]) and gif.size == (480, 360)
+
+
+def test_eval_drives_on_the_track_the_checkpoint_trained_on(dqn, smoke_run):
+    """Without --track, --eval uses the run's own world (here "easy"); a flag overrides it."""
+    checkpoint = str(smoke_run[0] / "smoke" / "last.pt")
+    common = ["--eval", checkpoint, "--episodes", "1", "--eval-laps", "1", "--threads", "1"]
+    assert dqn.main(common)["track"] == "easy"
+    assert dqn.main([*common, "--track", "straight"])["track"] == "straight"
 
 
 def test_eval_loads_a_weights_only_checkpoint(dqn, tmp_path):
@@ -164,6 +183,8 @@ def run_main(dqn, capsys, argv):
     (["--loss", "mse"], "loss"),
     (["--device", "tpu"], "device"),
     (["--track", "v9"], "track"),
+    (["--train-start", "middle"], "train-start"),
+    (["--track-seed", "-1"], "--track-seed must be >= 0"),
     (["--history", "2"], "history"),
     (["--replay-size", "0"], "--replay-size must be > 0"),
     (["--batch-size", "-3"], "--batch-size must be > 0"),
@@ -179,6 +200,14 @@ def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, me
     assert code == 2, f"bad input {argv} must exit with code 2 like argparse"
     assert message in err, f"the error message for {argv} should mention {message!r}: {err}"
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("field, value", [("train_start", "middle"), ("optimizer", "sgd"),
+                                          ("track", "v9")])
+def test_validate_checks_choices_of_args_built_in_code(dqn, field, value):
+    """Args(...) built in a notebook skips argparse: validate() must still name the bad value."""
+    with pytest.raises(ValueError, match=f"--{field.replace('_', '-')} '{value}'"):
+        dqn.validate(dqn.Args(**{field: value}))
 
 
 def test_incompatible_checkpoint_is_refused(dqn, capsys, smoke_run):
@@ -288,7 +317,7 @@ def test_training_loop_learns_to_drive_the_easy_track(dqn, tmp_path):
     train(dqn, tmp_path, "learn", "--total-steps", "2500", "--learning-starts", "500",
           "--replay-size", "2500", "--eps-decay-steps", "1500", "--target-period", "100",
           "--train-frequency", "2", "--optimizer", "adam", "--learning-rate", "5e-4",
-          "--max-episode-steps", "300", "--seed", "2", "--threads", "2")
+          "--max-episode-steps", "300", "--seed", "2", "--threads", "2", "--train-start", "line")
     summary = dqn.main(["--eval", str(tmp_path / "learn" / "last.pt"), "--episodes", "5",
                         "--track", "easy", "--eval-laps", "3", "--seed", "1", "--threads", "2"])
     greedy = summary["total"]["distance"] / 5
