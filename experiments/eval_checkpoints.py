@@ -1,0 +1,106 @@
+"""Greedy evaluation of every step_<N>.pt of one or more runs: how well the agent drives as it trains.
+
+    python experiments/eval_checkpoints.py runs/default_s1 --episodes 10 --seed 100 \
+        --csv results/default_s1_checkpoints.csv --plot results/default_s1_checkpoints.png
+
+The training metrics show exploring episodes (epsilon > 0, and with --train-start random they
+start anywhere on the lap); this drives each checkpoint the way `dqn_racer.py --eval` does (from
+the start line after --random-start-steps random actions, until a crash or --eval-laps laps) and
+prints one row per checkpoint: mean turns completed, episodes with a full lap, laps, crashes.
+Extra dqn_racer flags (e.g. --track random --track-seed 7) are passed on to every evaluation.
+--plot (needs the `plots` extra, matplotlib) draws turns completed and episodes with a lap
+against training steps, one line per run.
+"""
+import argparse
+import contextlib
+import csv
+import glob
+import io
+import os
+import pathlib
+import re
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+import dqn_racer  # noqa: E402
+
+COLUMNS = ("run", "step", "episodes", "mean_turns_completed", "episodes_with_a_lap", "laps",
+           "crashes", "mean_speed")
+
+
+def checkpoints(run_dir):
+    """[(step, path)] of a run's step_<N>.pt files, by step; ValueError if there are none."""
+    found = []
+    for path in glob.glob(os.path.join(run_dir, "step_*.pt")):
+        match = re.fullmatch(r"step_(\d+)\.pt", os.path.basename(path))
+        if match:
+            found.append((int(match.group(1)), path))
+    if not found:
+        raise ValueError(f"{run_dir!r} has no step_<N>.pt checkpoints")
+    return sorted(found)
+
+
+def evaluate_run(run_dir, flags):
+    """One row (dict of COLUMNS) per checkpoint of run_dir, evaluated with dqn_racer --eval."""
+    rows = []
+    for step, path in checkpoints(run_dir):
+        with contextlib.redirect_stdout(io.StringIO()):  # keep only our table on the screen
+            total = dqn_racer.main(["--eval", path, *flags])["total"]
+        rows.append({"run": run_dir, "step": step, **{key: total[key] for key in COLUMNS[2:]}})
+        print("{run} step {step}: turns {mean_turns_completed:.1f}, a lap in "
+              "{episodes_with_a_lap}/{episodes}, laps {laps}, crashes {crashes}, speed "
+              "{mean_speed:.3f}".format(**rows[-1]), flush=True)
+    return rows
+
+
+def plot(rows, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (turns_ax, laps_ax) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for run in dict.fromkeys(row["run"] for row in rows):
+        mine = [row for row in rows if row["run"] == run]
+        steps = [row["step"] for row in mine]
+        label = os.path.basename(os.path.normpath(run))
+        turns_ax.plot(steps, [row["mean_turns_completed"] for row in mine], "o-", label=label)
+        laps_ax.plot(steps, [row["episodes_with_a_lap"] / row["episodes"] for row in mine], "o-",
+                     label=label)
+    turns_ax.set_ylabel("turns completed per episode (mean)")
+    laps_ax.set_ylabel("share of episodes with a full lap")
+    laps_ax.set_ylim(-0.05, 1.05)
+    for ax in (turns_ax, laps_ax):
+        ax.set_xlabel("agent steps of training")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle("greedy evaluation of the checkpoints (from the start line, random first actions)")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run folders holding step_<N>.pt checkpoints")
+    parser.add_argument("--csv", default="", help="write the rows to this CSV file")
+    parser.add_argument("--plot", default="", help="write a PNG of the rows (needs matplotlib)")
+    args, flags = parser.parse_known_args(argv)
+    try:
+        rows = [row for run in args.runs for row in evaluate_run(run, flags)]
+    except ValueError as error:
+        parser.error(str(error))
+    if args.csv:
+        os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
+        with open(args.csv, "w", newline="") as f:
+            writer = csv.DictWriter(f, COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+    if args.plot:
+        plot(rows, args.plot)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+"""experiments/eval_checkpoints.py: one greedy evaluation per step_<N>.pt, the same as --eval."""
+import csv
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+import eval_checkpoints  # noqa: E402
+
+dqn_racer = eval_checkpoints.dqn_racer  # the script it evaluates with (not --impl)
+
+SMALL = ["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts", "100",
+         "--eps-decay-steps", "200", "--target-period", "10", "--max-episode-steps", "60",
+         "--threads", "1"]
+EVAL = ["--episodes", "2", "--eval-laps", "1", "--seed", "5", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    dqn_racer.main([*SMALL, "--runs-dir", str(runs), "--run-name", "tiny", "--total-steps", "300",
+              "--checkpoint-every", "150"])
+    return runs / "tiny"
+
+
+def test_one_row_per_checkpoint_equal_to_dqn_eval(run_dir, tmp_path):
+    out = tmp_path / "rows.csv"
+    rows = eval_checkpoints.main([str(run_dir), *EVAL, "--csv", str(out)])
+    assert [row["step"] for row in rows] == [150, 300], "checkpoints in step order"
+    for row in rows:
+        total = dqn_racer.main(["--eval", str(run_dir / f"step_{row['step']}.pt"), *EVAL])["total"]
+        assert row["mean_turns_completed"] == total["mean_turns_completed"]
+        assert (row["episodes_with_a_lap"], row["laps"], row["crashes"]) == (
+            total["episodes_with_a_lap"], total["laps"], total["crashes"])
+    with open(out, newline="") as f:
+        written = list(csv.DictReader(f))
+    assert [int(row["step"]) for row in written] == [150, 300]
+    assert list(written[0]) == list(eval_checkpoints.COLUMNS)
+
+
+def test_a_folder_without_checkpoints_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        eval_checkpoints.main([str(tmp_path)])
+    assert exit_info.value.code == 2 and "no step_<N>.pt" in capsys.readouterr().err
+
+
+def test_writes_a_png(run_dir, tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "curve.png"
+    eval_checkpoints.main([str(run_dir), *EVAL, "--plot", str(out)])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
