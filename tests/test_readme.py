@@ -108,3 +108,15 @@ def test_test_command_matches_ci():
 
 def test_pinned_torch_is_explained():
     assert "torch==2.13.0" in " ".join(bash_lines()) and "`torch==2.13.0` is pinned" in README
+
+
+def test_the_shipped_agent_loads_and_drives(dqn, tmp_path):
+    """The README's first command after the install: checkpoints/racer.pt, weights only, <= 8 MB."""
+    path = ROOT / "checkpoints" / "racer.pt"
+    assert path.stat().st_size <= 8 * 2**20, "the shipped checkpoint must stay <= 8 MB"
+    weights, config = dqn.load_weights(str(path))
+    assert set(weights) == set(dqn.make_network(config, dqn.torch.device("cpu")).state_dict())
+    gif = tmp_path / "drive.gif"
+    summary = dqn.main(["--eval", str(path), "--episodes", "1", "--eval-laps", "1",
+                        "--gif", str(gif), "--gif-steps", "5", "--threads", "1"])
+    assert summary["total"]["episodes"] == 1 and gif.stat().st_size > 0
