@@ -174,7 +174,8 @@ def validate(args):
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("track_seed", "traffic", "learning_starts", "threads", "random_start_steps", "max_grad_norm"):
+    for name in ("track_seed", "traffic", "learning_starts", "threads", "random_start_steps",
+                 "max_grad_norm"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.reward not in sim.rewards.REWARDS:
@@ -935,13 +936,14 @@ def train(args):
                                                                1e-9)
     summary["wall_seconds"] = time.perf_counter() - start_clock
     summary["peak_rss_mb"] = peak_rss_mb()
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    text = json.dumps(summary, indent=2)
+    atomic_write(os.path.join(run_dir, "summary.json"), lambda f: f.write(text.encode()))
     if stop:
         print(f"interrupted: saved the run at step {run.step}; continue with "
               f"python dqn_racer.py --resume {run_dir}")
     else:
-        memory = "" if summary["peak_rss_mb"] is None else f", peak memory {summary['peak_rss_mb']:.0f} MiB"
+        rss = summary["peak_rss_mb"]
+        memory = "" if rss is None else f", peak memory {rss:.0f} MiB"
         print(f"trained {run.step} steps in {summary['wall_seconds'] / 60:.1f} min{memory}; "
               f"drive it: python dqn_racer.py --eval {os.path.join(run_dir, 'best.pt')}")
     return summary

@@ -1,4 +1,4 @@
-"""Greedy evaluation of every step_<N>.pt of one or more runs: how well the agent drives as it trains.
+"""Greedy evaluation of every step_<N>.pt of runs: how well the agent drives as it trains.
 
     python experiments/eval_checkpoints.py runs/default_s1 --episodes 10 --seed 100 \
         --csv results/default_s1_checkpoints.csv --plot results/default_s1_checkpoints.png

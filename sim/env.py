@@ -109,8 +109,8 @@ class RacerEnv(gym.Env):
     start_position="random" instead starts at the beginning of a segment drawn uniformly from
     np_random (also at speed 0; for training on every part of the lap, "exploring starts"),
     and a number in [0, 1) starts at that fraction of the lap. turns_completed counts the curve
-    sections passed since the start; lap counts crossings of the start line. With sprites and traffic,
-    roadside sprites and cars are re-drawn from np_random at every reset.
+    sections passed since the start; lap counts crossings of the start line. With sprites and
+    traffic, roadside sprites and cars are re-drawn from np_random at every reset.
 
     ## Episode End
     Terminated after the frame on which the car hits a car or a roadside sprite or |x| > x_bound
@@ -123,8 +123,8 @@ class RacerEnv(gym.Env):
     obs_width, obs_height, action_set, reward, reward_fn, reward_reduce ("mean"/"sum"),
     x_bound (terminal |x|, road edge = 1), max_steps, max_laps, random_start_steps,
     start_position (0.0 = the start line, a fraction of the lap, or "random"; also a reset
-    option, like random_start_steps), render_mode (None or "rgb_array": render() gives the render_height x render_width human
-    view with HUD).
+    option, like random_start_steps), render_mode (None or "rgb_array": render() gives the
+    render_height x render_width human view with HUD).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
