@@ -69,7 +69,7 @@ def _check_positive_int(name, value, allow_none=False, allow_zero=False):
 
 
 def _check_start_position(value):
-    if value == "random" and isinstance(value, str):
+    if isinstance(value, str) and value == "random":
         return
     if (not isinstance(value, (int, float, np.floating)) or isinstance(value, bool)
             or not 0 <= value < 1):
@@ -191,14 +191,11 @@ class RacerEnv(gym.Env):
     # --- Gymnasium API ---
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        random_start_steps = self.random_start_steps
-        if options and "random_start_steps" in options:
-            random_start_steps = options["random_start_steps"]
-            _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
-        start_position = self.start_position
-        if options and "start_position" in options:
-            start_position = options["start_position"]
-            _check_start_position(start_position)
+        options = options or {}
+        random_start_steps = options.get("random_start_steps", self.random_start_steps)
+        _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
+        start_position = options.get("start_position", self.start_position)
+        _check_start_position(start_position)
         if self.sprites:
             self.track = with_sprites(self.road, self.np_random)
             for renderer in (self._obs_renderer, self._human_renderer):
