@@ -123,7 +123,10 @@ class Args:
     rms_eps: float = arg(0.01, "RMSProp epsilon, the original's 0.01 (torch adds it outside "
                          "the sqrt, TensorFlow inside: see make_optimizer)")
     max_grad_norm: float = arg(0.0, "clip the gradient norm to this (0: no clipping)")
-    best_window: int = arg(10, "best.pt: best mean episode reward over this many episodes")
+    eval_every: int = arg(10_000, "training: every this many steps drive the greedy agent as "
+                          "--eval does (seeds from --eval-seed) and keep the best as best.pt")
+    eval_seed: int = arg(100, "training: first seed of those evaluations (report results on "
+                         "other seeds: they chose best.pt)")
     # evaluation
     eval: str = arg("", "evaluate this checkpoint instead of training")
     episodes: int = arg(10, "evaluation episodes")
@@ -170,12 +173,12 @@ def validate(args):
 
     positive = ("obs_size", "total_steps", "checkpoint_every", "max_episode_steps", "replay_size",
                 "batch_size", "train_frequency", "target_period", "eps_decay_steps",
-                "per_sort_every", "best_window", "episodes", "eval_laps", "gif_steps")
+                "per_sort_every", "eval_every", "episodes", "eval_laps", "gif_steps")
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     for name in ("track_seed", "traffic", "learning_starts", "threads", "random_start_steps",
-                 "max_grad_norm"):
+                 "max_grad_norm", "seed", "eval_seed"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.reward not in sim.rewards.REWARDS:
@@ -671,6 +674,9 @@ def check_compatible(saved, given, what):
 
 METRICS = ("step", "episode", "episode_reward", "rolling_reward", "mean_q", "loss", "epsilon",
            "turns_completed", "laps", "steps_per_second")
+# evaluations.csv: one row per greedy evaluation during training (the totals of drive_episodes)
+EVALUATIONS = ("step", "mean_turns_completed", "episodes_with_a_lap", "laps", "crashes",
+               "crashes_per_lap", "mean_speed")
 
 
 class Run:
@@ -693,9 +699,9 @@ class Run:
         self.episode_reward = 0.0
         self.episode_losses, self.episode_qs = [], []
         self.rolling = collections.deque(maxlen=1000)  # rewards of the last 1,000 steps
-        self.recent_returns = collections.deque(maxlen=args.best_window)
-        self.best_score = -float("inf")
+        self.best_score = -float("inf")  # of the greedy evaluations: mean turns completed
         self.metrics_rows = 0
+        self.evaluation_rows = 0
         self.info = {}
         # How the current episode began and what was done in it: enough to replay the env to
         # exactly where it is (same seed + same actions -> same states).
@@ -734,7 +740,7 @@ def save_resume_state(path, run):
     (replayed on resume: simpler and sturdier than pickling the env with its renderers)."""
     state = {name: getattr(run, name) for name in
              ("step", "updates", "episode", "episode_reward", "episode_losses", "episode_qs",
-              "rolling", "recent_returns", "best_score", "metrics_rows", "rng", "episode_seed",
+              "rolling", "best_score", "metrics_rows", "evaluation_rows", "rng", "episode_seed",
               "episode_rng_state", "episode_actions")}
     state.update(q_net=run.q_net.state_dict(), target_net=run.target_net.state_dict(),
                  optimizer=run.optimizer.state_dict(), replay=run.replay.state_dict(),
@@ -773,6 +779,10 @@ def resume_args(args, given):
         raise ValueError(f"--resume {args.resume!r}: no resume.state in that folder")
     with open(os.path.join(args.resume, "config.json")) as f:
         saved = json.load(f)
+    differ = sorted(set(saved) ^ {f.name for f in dataclasses.fields(Args)})
+    if differ:
+        raise ValueError(f"--resume {args.resume!r}: its config.json comes from another version "
+                         f"of dqn_racer.py (settings {differ} differ); start a new run")
     for key, value in given.items():
         if key not in RESUMABLE_KEYS and value != saved[key]:
             raise ValueError(f"--resume: the run was started with --{key.replace('_', '-')} "
@@ -793,16 +803,16 @@ def open_run_dir(args):
     return args, run_dir
 
 
-def open_metrics(run_dir, keep_rows):
-    """metrics.csv, cut back to the rows written before the state being resumed."""
-    path = os.path.join(run_dir, "metrics.csv")
+def open_csv(path, header, keep_rows):
+    """A CSV log (metrics.csv, evaluations.csv), cut back to the rows written before the state
+    being resumed."""
     rows = []
     if keep_rows and os.path.isfile(path):
         with open(path, newline="") as f:
             rows = list(csv.reader(f))[1:keep_rows + 1]
     f = open(path, "w", newline="")
     writer = csv.writer(f)
-    writer.writerow(METRICS)
+    writer.writerow(header)
     writer.writerows(rows)
     return f, writer
 
@@ -835,7 +845,10 @@ def train(args):
         run.start_episode(seed=args.seed)
     run.q_net.train()
     run.target_net.requires_grad_(False)
-    metrics_file, metrics = open_metrics(run_dir, run.metrics_rows)
+    metrics_file, metrics = open_csv(os.path.join(run_dir, "metrics.csv"), METRICS,
+                                     run.metrics_rows)
+    evaluations_file, evaluations = open_csv(os.path.join(run_dir, "evaluations.csv"),
+                                             EVALUATIONS, run.evaluation_rows)
     writer = None
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -900,29 +913,32 @@ def train(args):
                             writer.add_scalar(f"charts/{name}", row[name], run.step)
                 progress.set_postfix(eps=f"{epsilon:.3f}", reward=f"{row['rolling_reward']:.3f}",
                                      episode=run.episode, refresh=False)
-                run.recent_returns.append(run.episode_reward)
-                # best.pt: the best mean reward of the last best_window episodes while learning.
-                # One episode alone is too noisy (exploration, luck), and the per-step rolling
-                # average rewards speed but not how far the car gets before it crashes.
-                score = float(np.mean(run.recent_returns))
-                if learning and len(run.recent_returns) == args.best_window \
-                        and score > run.best_score:
-                    run.best_score = score
-                    save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
                 run.episode += 1
                 run.start_episode()
             progress.update(1)
+            if learning and run.step % args.eval_every == 0:
+                # best.pt: the weights that drove furthest greedily. Training rewards cannot
+                # tell: they come with exploration and random starts, and greedy driving swings
+                # a lot between weights a few thousand updates apart.
+                total = greedy_evaluation(run.q_net, args, device)
+                evaluations.writerow([run.step] + [total[name] for name in EVALUATIONS[1:]])
+                evaluations_file.flush()
+                run.evaluation_rows += 1
+                if total["mean_turns_completed"] > run.best_score:
+                    run.best_score = total["mean_turns_completed"]
+                    save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
             if run.step % args.checkpoint_every == 0:
                 save_checkpoints()
         loop_end = (time.perf_counter(), time.process_time())
         if run.step % args.checkpoint_every != 0:
             save_checkpoints()
-        if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for a best window
+        if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for an evaluation
             save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         progress.close()
         metrics_file.close()
+        evaluations_file.close()
     if writer is not None:
         writer.close()
     run.env.close()
@@ -989,20 +1005,32 @@ def evaluate(args, weights):
     q_net = make_network(network_config(args), device)
     q_net.load_state_dict(weights)
     q_net.eval()
+    return drive_episodes(args, greedy_policy(q_net, device), args.eval)
 
-    def greedy(state, env):
+
+def greedy_policy(q_net, device):
+    """The policy argmax_a Q(s, a), with its Q-values, in drive_episodes' form."""
+    def policy(state, env):
         qs = q_values(q_net, state, device)
         return int(qs.argmax()), qs
 
-    return drive_episodes(args, greedy, args.eval)
+    return policy
 
 
-def drive_episodes(args, policy, label):
+def greedy_evaluation(q_net, args, device):
+    """During training: drive_episodes with the online net on seeds args.eval_seed...; the totals.
+    It uses its own env and seeds and draws from no global RNG, so the run goes on unchanged."""
+    eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif="")
+    return drive_episodes(eval_args, greedy_policy(q_net, device), "training", quiet=True)["total"]
+
+
+def drive_episodes(args, policy, label, quiet=False):
     """Drive args.episodes episodes from random starts (args.random_start_steps random actions
     first) until a crash or args.eval_laps laps; print and return per-episode and total results.
 
     policy(state, env) -> (action, Q-values or None); the same evaluation serves the trained
-    agent and the baselines of experiments/baselines.py. label names the policy in the summary.
+    agent, its evaluations during training and the baselines of experiments/baselines.py. label
+    names the policy in the summary; quiet prints nothing.
     """
     env = make_env(args, render_mode="rgb_array" if args.gif else None, max_laps=args.eval_laps)
     action_names = env.unwrapped.action_names
@@ -1020,12 +1048,16 @@ def drive_episodes(args, policy, label):
             obs, _, terminated, truncated, info = env.step(action)
             stack.push(obs)
             speeds.append(info["speed"] / info["max_speed"])
+        # what ended it: a car, a roadside sprite, leaving the road (|x| > x bound), or nothing
+        crash = (info["collision"] or "off_road") if terminated else None
         episodes.append({"episode": episode, "turns_completed": int(info["turns_completed"]),
-                         "laps": int(info["lap"]), "crashed": bool(terminated),
+                         "laps": int(info["lap"]), "crashed": bool(terminated), "crash": crash,
                          "distance": float(info["distance"]), "steps": len(speeds),
                          "mean_speed": float(np.mean(speeds))})
-        print("episode {episode}: turns {turns_completed}, laps {laps}, crashed {crashed}, "
-              "distance {distance:.0f}, mean speed {mean_speed:.3f} of max".format(**episodes[-1]))
+        if not quiet:
+            print("episode {episode}: turns {turns_completed}, laps {laps}, crash {crash}, "
+                  "distance {distance:.0f}, mean speed {mean_speed:.3f} of max"
+                  .format(**episodes[-1]))
     env.close()
     total = {"episodes": len(episodes),
              "turns_completed": sum(e["turns_completed"] for e in episodes),
@@ -1033,15 +1065,22 @@ def drive_episodes(args, policy, label):
              "laps": sum(e["laps"] for e in episodes),
              "episodes_with_a_lap": sum(e["laps"] >= 1 for e in episodes),
              "crashes": sum(e["crashed"] for e in episodes),
+             "car_collisions": sum(e["crash"] == "car" for e in episodes),
+             "sprite_collisions": sum(e["crash"] == "sprite" for e in episodes),
+             "off_road": sum(e["crash"] == "off_road" for e in episodes),
              "distance": float(sum(e["distance"] for e in episodes)),
              "mean_speed": float(np.mean([e["mean_speed"] for e in episodes]))}
-    # crashes (with traffic: collisions, each ends an episode) per lap length driven
+    # per lap length driven: every crash (each ends an episode), and collisions with cars alone
     laps_driven = max(total["distance"], 1.0) / env.unwrapped.track.length
+    total["laps_driven"] = laps_driven
     total["crashes_per_lap"] = total["crashes"] / laps_driven
-    print("total: turns {turns_completed} (mean {mean_turns_completed:.2f}), laps {laps}, "
-          "a full lap in {episodes_with_a_lap}/{episodes} episodes, crashes {crashes}/{episodes} "
-          "({crashes_per_lap:.2f} per lap driven), distance {distance:.0f}, mean speed "
-          "{mean_speed:.3f} of max".format(**total))
+    total["car_collisions_per_lap"] = total["car_collisions"] / laps_driven
+    if not quiet:
+        print("total: turns {turns_completed} (mean {mean_turns_completed:.2f}), laps {laps}, "
+              "a full lap in {episodes_with_a_lap}/{episodes} episodes, crashes {crashes}/"
+              "{episodes} ({crashes_per_lap:.2f} per lap driven; cars {car_collisions}, sprites "
+              "{sprite_collisions}, off road {off_road}), distance {distance:.0f}, mean speed "
+              "{mean_speed:.3f} of max".format(**total))
     summary = {"checkpoint": label, "config": network_config(args), "seed": args.seed,
                "random_start_steps": args.random_start_steps, "eval_laps": args.eval_laps,
                "track": args.track, "track_seed": args.track_seed, "traffic": args.traffic,

@@ -17,7 +17,7 @@ from PIL import Image
 # A small, fast setting: 36x36 frames (the smallest the Nature CNN takes), the short "easy" track.
 SMALL = ["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts", "100",
          "--eps-decay-steps", "200", "--target-period", "10", "--max-episode-steps", "60",
-         "--best-window", "2", "--threads", "1"]
+         "--eval-every", "100", "--episodes", "2", "--eval-laps", "1", "--threads", "1"]
 
 
 def metrics_rows(run_dir):
@@ -77,6 +77,45 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
     a, _ = dqn.load_weights(str(tmp_path / "split" / "last.pt"))
     b, _ = dqn.load_weights(str(smoke_dir / "last.pt"))
     assert all(torch.equal(a[key], b[key]) for key in a), "the final weights must be identical"
+    assert evaluation_rows(tmp_path / "split") == evaluation_rows(smoke_dir), (
+        "the evaluations during training, and so best.pt, must survive a resume unchanged")
+
+
+def evaluation_rows(run_dir):
+    with open(os.path.join(run_dir, "evaluations.csv"), newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_best_pt_holds_the_weights_that_drove_furthest(dqn, smoke_run):
+    """evaluations.csv has a greedy evaluation every --eval-every steps once learning runs, and
+    best.pt is the first of those with the most turns: evaluated again it scores the same."""
+    tmp_path, _ = smoke_run
+    run_dir = tmp_path / "smoke"
+    rows = evaluation_rows(run_dir)
+    assert [int(row["step"]) for row in rows] == [200, 300], (
+        "learning starts after step 100: evaluations at steps 200 and 300 (--eval-every 100)")
+    assert list(rows[0]) == list(dqn.EVALUATIONS)
+    scores = [float(row["mean_turns_completed"]) for row in rows]
+    weights, saved = dqn.load_weights(str(run_dir / "best.pt"))
+    assert saved["step"] == int(rows[scores.index(max(scores))]["step"])
+    args = dqn.Args(**saved["args"])
+    q_net = dqn.make_network(dqn.network_config(args), torch.device("cpu"))
+    q_net.load_state_dict(weights)
+    again = dqn.greedy_evaluation(q_net, args, torch.device("cpu"))
+    assert again["mean_turns_completed"] == max(scores)
+    assert again["distance"] > 0 and again["episodes"] == 2
+
+
+def test_evaluations_during_training_leave_the_run_unchanged(dqn, tmp_path, smoke_run):
+    """The greedy evaluations use their own env and seeds: without them (one at the very end)
+    the run's episodes and weights are the same."""
+    train(dqn, tmp_path, "quiet", "--total-steps", "300", "--checkpoint-every", "150",
+          "--eval-every", "300")
+    assert metrics_rows(tmp_path / "quiet") == metrics_rows(smoke_run[0] / "smoke")
+    a, _ = dqn.load_weights(str(tmp_path / "quiet" / "last.pt"))
+    b, _ = dqn.load_weights(str(smoke_run[0] / "smoke" / "last.pt"))
+    assert all(torch.equal(a[key], b[key]) for key in a)
+    assert [int(row["step"]) for row in evaluation_rows(tmp_path / "quiet")] == [300]
 
 
 def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_path):
@@ -123,6 +162,21 @@ def test_other_options_train_and_resume(dqn, tmp_path, flags):
     assert resumed["step"] == 200
 
 
+def test_drive_episodes_names_what_ended_each_episode(dqn):
+    """A driver that always steers left leaves the road in every episode: each crash is
+    "off_road", and the totals count them per lap driven."""
+    args = dqn.Args(track="easy", obs_size=36, episodes=3, eval_laps=1, random_start_steps=0)
+    left = dqn.make_env(args).unwrapped.action_names.index("left+faster")
+    summary = dqn.drive_episodes(args, lambda state, env: (left, None), "always left",
+                                 quiet=True)
+    assert [e["crash"] for e in summary["episodes"]] == ["off_road"] * 3
+    total = summary["total"]
+    assert total["off_road"] == total["crashes"] == 3
+    assert total["car_collisions"] == total["sprite_collisions"] == 0
+    assert total["crashes_per_lap"] == pytest.approx(3 / total["laps_driven"])
+    assert total["car_collisions_per_lap"] == 0
+
+
 def test_eval_json_and_gif(dqn, smoke_run, tmp_path, capsys):
     checkpoint = str(smoke_run[0] / "smoke" / "best.pt")
     json_path, gif_path = tmp_path / "summary.json", tmp_path / "drive.gif"
@@ -135,7 +189,9 @@ def test_eval_json_and_gif(dqn, smoke_run, tmp_path, capsys):
     assert saved == json.loads(json.dumps(summary))
     assert len(saved["episodes"]) == 2
     for episode in saved["episodes"]:
-        assert {"turns_completed", "laps", "crashed", "distance", "mean_speed"} <= set(episode)
+        assert {"turns_completed", "laps", "crashed", "crash", "distance", "mean_speed"} <= set(
+            episode)
+        assert episode["crashed"] == (episode["crash"] is not None)
         assert episode["crashed"] or episode["laps"] == 1, (
             "an evaluation episode ends at a crash or after --eval-laps laps")
     for key in ("turns_completed", "laps", "episodes_with_a_lap", "crashes", "crashes_per_lap",
@@ -222,6 +278,19 @@ def test_incompatible_checkpoint_is_refused(dqn, capsys, smoke_run):
 def test_resume_refuses_changed_settings(dqn, capsys, smoke_run):
     code, err = run_main(dqn, capsys, ["--resume", str(smoke_run[0] / "smoke"), "--gamma", "0.5"])
     assert code == 2 and "gamma" in err
+
+
+def test_resume_refuses_a_run_of_another_version(dqn, capsys, smoke_run, tmp_path):
+    """A config.json with a setting this version does not have (here an older one's) is refused
+    by name, not with a TypeError."""
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "resume.state").write_bytes(b"")
+    config = json.loads((smoke_run[0] / "smoke" / "config.json").read_text())
+    config["best_window"] = config.pop("eval_every")
+    (old / "config.json").write_text(json.dumps(config))
+    code, err = run_main(dqn, capsys, ["--resume", str(old)])
+    assert code == 2 and "best_window" in err and "eval_every" in err and "version" in err
 
 
 def test_unreadable_checkpoint_is_refused(dqn, capsys, tmp_path):
@@ -317,7 +386,8 @@ def test_training_loop_learns_to_drive_the_easy_track(dqn, tmp_path):
     train(dqn, tmp_path, "learn", "--total-steps", "2500", "--learning-starts", "500",
           "--replay-size", "2500", "--eps-decay-steps", "1500", "--target-period", "100",
           "--train-frequency", "2", "--optimizer", "adam", "--learning-rate", "5e-4",
-          "--max-episode-steps", "300", "--seed", "2", "--threads", "2", "--train-start", "line")
+          "--max-episode-steps", "300", "--seed", "2", "--threads", "2", "--train-start", "line",
+          "--eval-every", "2500")
     summary = dqn.main(["--eval", str(tmp_path / "learn" / "last.pt"), "--episodes", "5",
                         "--track", "easy", "--eval-laps", "3", "--seed", "1", "--threads", "2"])
     greedy = summary["total"]["distance"] / 5
