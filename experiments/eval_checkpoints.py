@@ -25,7 +25,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
 
 COLUMNS = ("run", "step", "episodes", "mean_turns_completed", "episodes_with_a_lap", "laps",
-           "crashes", "mean_speed")
+           "crashes", "car_collisions", "off_road", "laps_driven", "car_collisions_per_lap",
+           "mean_speed")
 
 
 def checkpoints(run_dir):
@@ -48,8 +49,9 @@ def evaluate_run(run_dir, flags):
             total = dqn_racer.main(["--eval", path, *flags])["total"]
         rows.append({"run": run_dir, "step": step, **{key: total[key] for key in COLUMNS[2:]}})
         print("{run} step {step}: turns {mean_turns_completed:.1f}, a lap in "
-              "{episodes_with_a_lap}/{episodes}, laps {laps}, crashes {crashes}, speed "
-              "{mean_speed:.3f}".format(**rows[-1]), flush=True)
+              "{episodes_with_a_lap}/{episodes}, laps {laps}, crashes {crashes} (cars "
+              "{car_collisions}, off road {off_road}; {car_collisions_per_lap:.2f} car "
+              "collisions per lap driven), speed {mean_speed:.3f}".format(**rows[-1]), flush=True)
     return rows
 
 
