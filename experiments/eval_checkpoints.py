@@ -9,7 +9,8 @@ the start line after --random-start-steps random actions, until a crash or --eva
 prints one row per checkpoint: mean turns completed, episodes with a full lap, laps, crashes.
 Extra dqn_racer flags (e.g. --track random --track-seed 7) are passed on to every evaluation.
 --plot (needs the `plots` extra, matplotlib) draws turns completed and episodes with a lap
-against training steps, one line per run.
+against training steps, one line per run. --rows A.csv B.csv draws (and writes) rows that earlier
+--csv runs wrote, without evaluating again: several runs' curves in one figure.
 """
 import argparse
 import contextlib
@@ -55,6 +56,16 @@ def evaluate_run(run_dir, flags):
     return rows
 
 
+def read_rows(path):
+    """The rows of a --csv file, numbers as numbers."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or set(rows[0]) - set(COLUMNS) or "step" not in rows[0]:
+        raise ValueError(f"{path!r} is not a CSV written by eval_checkpoints.py --csv")
+    return [{key: value if key == "run" else float(value) for key, value in row.items()}
+            for row in rows]
+
+
 def plot(rows, out):
     import matplotlib
 
@@ -85,18 +96,25 @@ def plot(rows, out):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", help="run folders holding step_<N>.pt checkpoints")
+    parser.add_argument("runs", nargs="*", help="run folders holding step_<N>.pt checkpoints")
+    parser.add_argument("--rows", nargs="+", default=[], metavar="CSV",
+                        help="instead of evaluating, take the rows of these earlier --csv files")
     parser.add_argument("--csv", default="", help="write the rows to this CSV file")
     parser.add_argument("--plot", default="", help="write a PNG of the rows (needs matplotlib)")
     args, flags = parser.parse_known_args(argv)
+    if bool(args.runs) == bool(args.rows):
+        parser.error("give run folders to evaluate, or --rows CSV files, not both")
     try:
-        rows = [row for run in args.runs for row in evaluate_run(run, flags)]
+        if args.rows:
+            rows = [row for path in args.rows for row in read_rows(path)]
+        else:
+            rows = [row for run in args.runs for row in evaluate_run(run, flags)]
     except ValueError as error:
         parser.error(str(error))
     if args.csv:
         os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
         with open(args.csv, "w", newline="") as f:
-            writer = csv.DictWriter(f, COLUMNS)
+            writer = csv.DictWriter(f, COLUMNS, restval="")
             writer.writeheader()
             writer.writerows(rows)
     if args.plot:

@@ -50,3 +50,32 @@ def test_writes_a_png(run_dir, tmp_path):
     out = tmp_path / "curve.png"
     eval_checkpoints.main([str(run_dir), *EVAL, "--plot", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rows_from_earlier_csv_files_are_drawn_without_evaluating(run_dir, tmp_path):
+    """--rows reads back what --csv wrote (numbers as numbers), for a figure of several runs."""
+    first = tmp_path / "first.csv"
+    rows = eval_checkpoints.main([str(run_dir), *EVAL, "--csv", str(first)])
+    both = tmp_path / "both.csv"
+    again = eval_checkpoints.main(["--rows", str(first), str(first), "--csv", str(both)])
+    assert again == [{key: row[key] if key == "run" else float(row[key]) for key in row}
+                     for row in rows] * 2
+    assert len(list(csv.DictReader(open(both)))) == 2 * len(rows)
+    pytest.importorskip("matplotlib")
+    eval_checkpoints.main(["--rows", str(first), "--plot", str(tmp_path / "rows.png")])
+    assert (tmp_path / "rows.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("argv", [[], ["runs/x", "--rows", "x.csv"]])
+def test_runs_or_rows_but_not_both(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        eval_checkpoints.main(argv)
+    assert exit_info.value.code == 2 and "not both" in capsys.readouterr().err
+
+
+def test_a_csv_of_something_else_is_refused(tmp_path, capsys):
+    other = tmp_path / "other.csv"
+    other.write_text("a,b\n1,2\n")
+    with pytest.raises(SystemExit) as exit_info:
+        eval_checkpoints.main(["--rows", str(other)])
+    assert exit_info.value.code == 2 and "not a CSV written by" in capsys.readouterr().err
