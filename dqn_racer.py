@@ -934,6 +934,19 @@ def train(args):
             save_checkpoints()
         if not os.path.isfile(os.path.join(run_dir, "best.pt")):  # too short for an evaluation
             save_weights(os.path.join(run_dir, "best.pt"), run.q_net, args, run.step)
+        # still under the Ctrl-C flag: a Ctrl-C right at the end must not lose summary.json
+        summary = {"run_dir": run_dir, "step": run.step, "updates": run.updates,
+                   "episodes": run.episode, "interrupted": bool(stop)}
+        if learning_clock is not None:
+            steps = run.step - learning_clock[2]
+            wall, cpu = loop_end[0] - learning_clock[0], loop_end[1] - learning_clock[1]
+            summary["learning_steps_per_second"] = steps / max(wall, 1e-9)
+            # CPU seconds of this process: less disturbed than wall time on a shared machine
+            summary["learning_steps_per_cpu_second"] = steps / max(cpu, 1e-9)
+        summary["wall_seconds"] = time.perf_counter() - start_clock
+        summary["peak_rss_mb"] = peak_rss_mb()
+        text = json.dumps(summary, indent=2)
+        atomic_write(os.path.join(run_dir, "summary.json"), lambda f: f.write(text.encode()))
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         progress.close()
@@ -942,18 +955,6 @@ def train(args):
     if writer is not None:
         writer.close()
     run.env.close()
-    summary = {"run_dir": run_dir, "step": run.step, "updates": run.updates,
-               "episodes": run.episode, "interrupted": bool(stop)}
-    if learning_clock is not None:
-        steps = run.step - learning_clock[2]
-        summary["learning_steps_per_second"] = steps / max(loop_end[0] - learning_clock[0], 1e-9)
-        # CPU seconds of this process: less disturbed than wall time on a shared machine
-        summary["learning_steps_per_cpu_second"] = steps / max(loop_end[1] - learning_clock[1],
-                                                               1e-9)
-    summary["wall_seconds"] = time.perf_counter() - start_clock
-    summary["peak_rss_mb"] = peak_rss_mb()
-    text = json.dumps(summary, indent=2)
-    atomic_write(os.path.join(run_dir, "summary.json"), lambda f: f.write(text.encode()))
     if stop:
         print(f"interrupted: saved the run at step {run.step}; continue with "
               f"python dqn_racer.py --resume {run_dir}")

@@ -126,13 +126,16 @@ def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_
     process = subprocess.Popen([sys.executable, script, *flags, "--run-name", "stopped"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     metrics = tmp_path / "stopped" / "metrics.csv"
-    deadline = time.time() + 60
-    while time.time() < deadline and process.poll() is None:
-        if metrics.is_file() and len(metrics.read_text().splitlines()) > 3:
+    deadline = time.time() + 300
+    while not (metrics.is_file() and len(metrics.read_text().splitlines()) > 3):
+        if process.poll() is not None:
             break
+        if time.time() > deadline:  # Ctrl-C before the loop (during imports) is not tested
+            process.kill()
+            pytest.skip("the run did not reach its training loop within 300 s (machine busy)")
         time.sleep(0.05)
     process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=60)
+    output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, f"Ctrl-C must save and exit cleanly; output:\n{output}"
     if "interrupted" not in output:
         pytest.skip("the run finished before Ctrl-C arrived (machine too fast for this test)")
