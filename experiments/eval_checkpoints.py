@@ -1,7 +1,7 @@
 """Greedy evaluation of every step_<N>.pt of runs: how well the agent drives as it trains.
 
     python experiments/eval_checkpoints.py runs/default_s1 --episodes 10 --seed 100 \
-        --csv results/default_s1_checkpoints.csv --plot results/default_s1_checkpoints.png
+        --csv results/default_s1_checkpoints.csv --plot results/default_s1.png
 
 The training metrics show exploring episodes (epsilon > 0, and with --train-start random they
 start anywhere on the lap); this drives each checkpoint the way `dqn_racer.py --eval` does (from
@@ -84,6 +84,7 @@ def plot(rows, out):
     laps_ax.set_ylabel("share of episodes with a full lap")
     laps_ax.set_ylim(-0.05, 1.05)
     for ax in (turns_ax, laps_ax):
+        ax.xaxis.set_major_formatter(lambda steps, _: f"{steps / 1000:.0f}k")
         ax.set_xlabel("agent steps of training")
         ax.grid(alpha=0.3)
         ax.legend()
