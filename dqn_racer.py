@@ -6,9 +6,11 @@ Figure 1, experience replay, the Q-learning error with a target network (eqs. 1-
 (4), the loss (5), prioritized replay with TD errors (6); then the training loop, checkpoints and
 evaluation. Search for "(4)" to find equation (4).
 
-A run writes runs/<name>/: config.json, metrics.csv (one row per episode), step_<N>.pt every
---checkpoint-every steps, last.pt, best.pt (weights + the config the net was built for, for
---eval) and resume.state (everything --resume needs). Ctrl-C saves all of them before exiting.
+A run writes runs/<name>/: config.json, metrics.csv (one row per episode), evaluations.csv (a
+greedy evaluation every --eval-every steps), step_<N>.pt every --checkpoint-every steps, last.pt,
+best.pt (the weights that drove furthest in those evaluations; each .pt holds the config the net
+was built for, for --eval), resume.state (everything --resume needs) and summary.json. Ctrl-C
+saves all of them before exiting.
 
     python dqn_racer.py                                   # train with the default settings
     python dqn_racer.py --help                            # every option of the paper is a flag
