@@ -57,13 +57,13 @@ def evaluate_run(run_dir, flags):
 
 
 def read_rows(path):
-    """The rows of a --csv file, numbers as numbers."""
+    """The rows of a --csv file, numbers as numbers (a column an older file lacks stays out)."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows or set(rows[0]) - set(COLUMNS) or "step" not in rows[0]:
         raise ValueError(f"{path!r} is not a CSV written by eval_checkpoints.py --csv")
-    return [{key: value if key == "run" else float(value) for key, value in row.items()}
-            for row in rows]
+    return [{key: value if key == "run" else float(value) for key, value in row.items()
+             if value != ""} for row in rows]
 
 
 def plot(rows, out):
@@ -104,7 +104,7 @@ def main(argv=None):
     parser.add_argument("--plot", default="", help="write a PNG of the rows (needs matplotlib)")
     args, flags = parser.parse_known_args(argv)
     if bool(args.runs) == bool(args.rows):
-        parser.error("give run folders to evaluate, or --rows CSV files, not both")
+        parser.error("give either run folders to evaluate or --rows CSV files (one of them)")
     try:
         if args.rows:
             rows = [row for path in args.rows for row in read_rows(path)]

@@ -61,6 +61,17 @@ def test_rows_from_earlier_csv_files_are_drawn_without_evaluating(run_dir, tmp_p
     assert again == [{key: row[key] if key == "run" else float(row[key]) for key in row}
                      for row in rows] * 2
     assert len(list(csv.DictReader(open(both)))) == 2 * len(rows)
+    older = tmp_path / "older.csv"  # written before the traffic columns existed
+    with open(older, "w", newline="") as f:
+        writer = csv.DictWriter(f, eval_checkpoints.COLUMNS[:7] + ("mean_speed",),
+                                extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    merged = tmp_path / "merged.csv"
+    eval_checkpoints.main(["--rows", str(older), str(first), "--csv", str(merged)])
+    back = eval_checkpoints.main(["--rows", str(merged)])
+    assert "car_collisions" not in back[0] and back[-1]["car_collisions"] == rows[-1][
+        "car_collisions"], "a column an older file lacks is written empty and read back absent"
     pytest.importorskip("matplotlib")
     eval_checkpoints.main(["--rows", str(first), "--plot", str(tmp_path / "rows.png")])
     assert (tmp_path / "rows.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -70,7 +81,7 @@ def test_rows_from_earlier_csv_files_are_drawn_without_evaluating(run_dir, tmp_p
 def test_runs_or_rows_but_not_both(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         eval_checkpoints.main(argv)
-    assert exit_info.value.code == 2 and "not both" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "either" in capsys.readouterr().err
 
 
 def test_a_csv_of_something_else_is_refused(tmp_path, capsys):
