@@ -27,6 +27,12 @@ def metrics_rows(run_dir):
     return [{k: v for k, v in row.items() if k != "steps_per_second"} for row in rows]
 
 
+def same_weights(dqn, path_a, path_b):
+    a, _ = dqn.load_weights(str(path_a))
+    b, _ = dqn.load_weights(str(path_b))
+    return a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
+
+
 def train(dqn, tmp_path, name, *flags):
     return dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--run-name", name, *flags])
 
@@ -74,9 +80,8 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
         "--resume must continue from the saved step and update counters")
     assert metrics_rows(tmp_path / "split") == metrics_rows(smoke_dir), (
         "a resumed run must reproduce the uninterrupted run exactly (same seed, CPU)")
-    a, _ = dqn.load_weights(str(tmp_path / "split" / "last.pt"))
-    b, _ = dqn.load_weights(str(smoke_dir / "last.pt"))
-    assert all(torch.equal(a[key], b[key]) for key in a), "the final weights must be identical"
+    assert same_weights(dqn, tmp_path / "split" / "last.pt", smoke_dir / "last.pt"), (
+        "the final weights must be identical")
     assert evaluation_rows(tmp_path / "split") == evaluation_rows(smoke_dir), (
         "the evaluations during training, and so best.pt, must survive a resume unchanged")
 
@@ -112,9 +117,7 @@ def test_evaluations_during_training_leave_the_run_unchanged(dqn, tmp_path, smok
     train(dqn, tmp_path, "quiet", "--total-steps", "300", "--checkpoint-every", "150",
           "--eval-every", "300")
     assert metrics_rows(tmp_path / "quiet") == metrics_rows(smoke_run[0] / "smoke")
-    a, _ = dqn.load_weights(str(tmp_path / "quiet" / "last.pt"))
-    b, _ = dqn.load_weights(str(smoke_run[0] / "smoke" / "last.pt"))
-    assert all(torch.equal(a[key], b[key]) for key in a)
+    assert same_weights(dqn, tmp_path / "quiet" / "last.pt", smoke_run[0] / "smoke" / "last.pt")
     assert [int(row["step"]) for row in evaluation_rows(tmp_path / "quiet")] == [300]
 
 
