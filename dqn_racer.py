@@ -88,7 +88,8 @@ class Args:
     history: int = arg(1, "frames stacked into one state (the paper: 4 with gray, then 1 with rgb)",
                        [1, 4])
     train_start: str = arg("random", "where training episodes start: random (a random segment of "
-                           "the lap) or line (the start line, as the paper)", ["random", "line"])
+                           "the lap), line (the start line, as the paper) or mixed (every other "
+                           "episode at the line)", ["random", "line", "mixed"])
     x_bound: float = arg(1.0, "the episode ends when |x| exceeds this: 1.0 = off the road "
                          "(road edges at +-1; the paper's code: 0.8)")
     max_episode_steps: int = arg(5_000, "truncate an episode after this many agent steps "
@@ -606,6 +607,16 @@ def make_env(args, render_mode=None, max_laps=None, start_position=0.0):
                     max_laps=max_laps, start_position=start_position, render_mode=render_mode)
 
 
+def training_start_position(train_start, episode):
+    """Where training episode number `episode` (0, 1, ...) starts: "random" (a random segment,
+    at speed 0) or 0.0 (the start line). Mixed starts alternate, so the replay holds both every
+    curve of the lap and the opening curves taken while still accelerating from the line, which
+    is how every evaluation begins."""
+    if train_start == "mixed":
+        return 0.0 if episode % 2 == 0 else "random"
+    return "random" if train_start == "random" else 0.0
+
+
 def select_device(name):
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
@@ -685,8 +696,8 @@ class Run:
     """Everything a stopped run needs to continue exactly (see save_resume_state)."""
 
     def __init__(self, args, device):
-        start_position = "random" if args.train_start == "random" else 0.0
-        self.env = make_env(args, start_position=start_position)
+        self.train_start = args.train_start
+        self.env = make_env(args)
         frame_shape = self.env.observation_space.shape
         self.n_actions = self.env.action_space.n
         self.q_net = make_network(network_config(args), device)
@@ -709,11 +720,14 @@ class Run:
         # exactly where it is (same seed + same actions -> same states).
         self.episode_seed, self.episode_rng_state, self.episode_actions = None, None, []
 
+    def start_options(self):
+        return {"start_position": training_start_position(self.train_start, self.episode)}
+
     def start_episode(self, seed=None):
         """Reset the env (seeded for the first episode, then from its own np_random)."""
         self.episode_seed, self.episode_actions = seed, []
         self.episode_rng_state = copy.deepcopy(self.env.unwrapped.np_random.bit_generator.state)
-        obs, self.info = self.env.reset(seed=seed)
+        obs, self.info = self.env.reset(seed=seed, options=self.start_options())
         self.stack.reset(obs)
         self.replay.add(obs, 0, 0.0, False, episode_start=True)
         self.episode_reward = 0.0
@@ -724,7 +738,7 @@ class Run:
         episode began, reset, and repeat the episode's actions."""
         if self.episode_seed is None:
             self.env.unwrapped.np_random.bit_generator.state = self.episode_rng_state
-        obs, self.info = self.env.reset(seed=self.episode_seed)
+        obs, self.info = self.env.reset(seed=self.episode_seed, options=self.start_options())
         self.stack.reset(obs)
         for action in self.episode_actions:
             obs, _, _, _, self.info = self.env.step(action)

@@ -115,6 +115,15 @@ def test_linear_epsilon_is_clamped(dqn):
         "epsilon must stay at its final value after the schedule (the original went below 0)")
 
 
+def test_training_start_positions(dqn):
+    """random: a random segment every episode; line: the start line; mixed: alternate, first
+    episode at the line."""
+    assert [dqn.training_start_position("mixed", episode) for episode in range(4)] == [
+        0.0, "random", 0.0, "random"]
+    assert {dqn.training_start_position("random", episode) for episode in range(3)} == {"random"}
+    assert {dqn.training_start_position("line", episode) for episode in range(3)} == {0.0}
+
+
 def test_linear_beta(dqn):
     assert dqn.linear_beta(0, 0.5, 1000) == pytest.approx(0.5), "beta starts at beta0"
     assert dqn.linear_beta(500, 0.5, 1000) == pytest.approx(0.75), "beta rises linearly"

@@ -86,6 +86,21 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
         "the evaluations during training, and so best.pt, must survive a resume unchanged")
 
 
+def test_mixed_starts_alternate_and_resume_exactly(dqn, tmp_path):
+    """--train-start mixed: resumed mid-episode, the env replays that episode from the start the
+    episode had (here a random one), so the run is the same as an uninterrupted one."""
+    whole = train(dqn, tmp_path, "whole", "--total-steps", "300", "--train-start", "mixed")
+    train(dqn, tmp_path, "split", "--total-steps", "170", "--checkpoint-every", "170",
+          "--train-start", "mixed")
+    episode_at_split = len(metrics_rows(tmp_path / "split"))
+    assert dqn.training_start_position("mixed", episode_at_split) == "random", (
+        "the test must stop the run inside an episode that began at a random segment")
+    resumed = dqn.main(["--resume", str(tmp_path / "split"), "--total-steps", "300"])
+    assert resumed["step"] == whole["step"] == 300
+    assert metrics_rows(tmp_path / "split") == metrics_rows(tmp_path / "whole")
+    assert same_weights(dqn, tmp_path / "split" / "last.pt", tmp_path / "whole" / "last.pt")
+
+
 def evaluation_rows(run_dir):
     with open(os.path.join(run_dir, "evaluations.csv"), newline="") as f:
         return list(csv.DictReader(f))
