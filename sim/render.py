@@ -220,14 +220,6 @@ def project(road, position, player_x, width, height):
                       int((player_segment - base) % road.n_segments), player_percent, player_y)
 
 
-def _spans(starts, counts):
-    """For runs of consecutive integers starting at `starts` with lengths `counts` (> 0):
-    (which run each element belongs to, the element's value), concatenated."""
-    run = np.arange(len(counts)).repeat(counts)
-    value = np.arange(len(run)) - (np.add.accumulate(counts) - counts - starts).repeat(counts)
-    return run, value
-
-
 def visible_segments(proj, height):
     """The game's hill test and the canvas's painting order.
 
@@ -592,25 +584,30 @@ class Renderer:
         level += kind_base
         level_size = atlas.size.take(level, axis=1)  # (2, I) width, height of the sampled bitmap
         # every covered column then every covered row, with its source column / source row;
-        # the scale is separable, so a pixel's source is its source row start + source column
-        of, value = _spans(first.ravel(), count.ravel())
-        sampled = ((value + 0.5 - origin.ravel()[of]) * (level_size / size).ravel()[of])
+        # the scale is separable, so a pixel's source is its source row start + source column.
+        # Per-instance values reach their columns and rows by repeat (cheaper than a gather).
+        flat_count = count.ravel()
+        run_start = np.add.accumulate(flat_count) - flat_count
+        value = np.arange(int(np.add.reduce(flat_count)))
+        value -= (run_start - first.ravel()).repeat(flat_count)
+        sampled = value + 0.5
+        sampled -= origin.ravel().repeat(flat_count)
+        sampled *= (level_size / size).ravel().repeat(flat_count)
         sampled = sampled.astype(np.int64)
-        np.minimum(sampled, (level_size.ravel() - 1)[of], out=sampled)
-        n_instances, n_columns = len(clip), int(np.add.reduce(count[0]))
+        np.minimum(sampled, (level_size.ravel() - 1).repeat(flat_count), out=sampled)
+        columns, rows = count
+        n_columns = int(np.add.reduce(columns))
         column_key = value[:n_columns] << 32
         column_key += sampled[:n_columns]
-        row_of = of[n_columns:] - n_instances
         row_key = value[n_columns:] * (self.width << 32)
-        row_key += atlas.base.take(level).take(row_of)
-        row_key += sampled[n_columns:] * level_size[0].take(row_of)
+        row_key += atlas.base.take(level).repeat(rows)
+        row_key += sampled[n_columns:] * level_size[0].repeat(rows)
         # pixels: each covered row of an instance times that instance's covered columns
-        per_row = count[0].take(row_of)
-        pixels = count[0] * count[1]
-        first_column = np.add.accumulate(count[0]) - count[0]
+        per_row = columns.repeat(rows)
+        pixels = columns * rows
         row_start = np.add.accumulate(per_row) - per_row
-        column = (np.arange(int(np.add.reduce(pixels)))
-                  - (row_start - first_column.take(row_of)).repeat(per_row))
+        column = np.arange(int(np.add.reduce(pixels)))
+        column -= (row_start - (run_start[:len(clip)]).repeat(rows)).repeat(per_row)
         key = row_key.repeat(per_row)
         key += column_key.take(column)
         return pixels, key
