@@ -10,13 +10,15 @@ prints one row per checkpoint: mean turns completed, episodes with a full lap, l
 Extra dqn_racer flags (e.g. --track random --track-seed 7) are passed on to every evaluation.
 --plot (needs the `plots` extra, matplotlib) draws turns completed and episodes with a lap
 against training steps, one line per run. --rows A.csv B.csv draws (and writes) rows that earlier
---csv runs wrote, without evaluating again: several runs' curves in one figure.
+--csv runs wrote, or a run's own evaluations.csv (the trainer's evaluations every --eval-every
+steps), without evaluating again: several runs' curves in one figure.
 """
 import argparse
 import contextlib
 import csv
 import glob
 import io
+import json
 import os
 import pathlib
 import re
@@ -57,13 +59,31 @@ def evaluate_run(run_dir, flags):
 
 
 def read_rows(path):
-    """The rows of a --csv file, numbers as numbers (a column an older file lacks stays out)."""
+    """The rows of a --csv file, numbers as numbers (a column an older file lacks stays out).
+    A run's own evaluations.csv (the trainer's greedy evaluations, dqn_racer.EVALUATIONS) is
+    read too: its run is its folder and its episodes are the run's --episodes."""
     with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows or set(rows[0]) - set(COLUMNS) or "step" not in rows[0]:
-        raise ValueError(f"{path!r} is not a CSV written by eval_checkpoints.py --csv")
-    return [{key: value if key == "run" else float(value) for key, value in row.items()
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    if tuple(reader.fieldnames or ()) == dqn_racer.EVALUATIONS:
+        run = os.path.dirname(path) or "."
+        with open(os.path.join(run, "config.json")) as f:
+            episodes = json.load(f)["episodes"]
+        rows = [{"run": run, "episodes": episodes, **{key: row[key] for key in COLUMNS if key in row}}
+                for row in rows]
+    elif not rows or set(rows[0]) - set(COLUMNS) or "step" not in rows[0]:
+        raise ValueError(f"{path!r} is not a CSV written by eval_checkpoints.py --csv "
+                         f"or a run's evaluations.csv")
+    return [{key: value if key == "run" else number(value) for key, value in row.items()
              if value != ""} for row in rows]
+
+
+def number(value):
+    """An int where the text is one (steps, counts), else a float."""
+    try:
+        return int(value)
+    except ValueError:
+        return float(value)
 
 
 def plot(rows, out):
@@ -99,7 +119,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="*", help="run folders holding step_<N>.pt checkpoints")
     parser.add_argument("--rows", nargs="+", default=[], metavar="CSV",
-                        help="instead of evaluating, take the rows of these earlier --csv files")
+                        help="instead of evaluating, take the rows of these earlier --csv files "
+                        "or runs' evaluations.csv")
     parser.add_argument("--csv", default="", help="write the rows to this CSV file")
     parser.add_argument("--plot", default="", help="write a PNG of the rows (needs matplotlib)")
     args, flags = parser.parse_known_args(argv)

@@ -20,7 +20,8 @@ EVAL = ["--episodes", "2", "--eval-laps", "1", "--seed", "5", "--threads", "1"]
 def run_dir(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
     dqn_racer.main([*SMALL, "--runs-dir", str(runs), "--run-name", "tiny", "--total-steps", "300",
-              "--checkpoint-every", "150"])
+              "--checkpoint-every", "150", "--eval-every", "150", "--episodes", "2",
+              "--eval-laps", "1"])
     return runs / "tiny"
 
 
@@ -75,6 +76,18 @@ def test_rows_from_earlier_csv_files_are_drawn_without_evaluating(run_dir, tmp_p
     pytest.importorskip("matplotlib")
     eval_checkpoints.main(["--rows", str(first), "--plot", str(tmp_path / "rows.png")])
     assert (tmp_path / "rows.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rows_of_a_runs_own_evaluations_csv(run_dir):
+    """--rows also reads the trainer's evaluations.csv: the same numbers as evaluating the
+    checkpoints the way the trainer did (its --episodes, --eval-laps and --eval-seed 100)."""
+    rows = eval_checkpoints.main(["--rows", str(run_dir / "evaluations.csv")])
+    assert [(row["run"], row["step"], row["episodes"]) for row in rows] == [
+        (str(run_dir), 150, 2), (str(run_dir), 300, 2)]
+    again = eval_checkpoints.main([str(run_dir), "--episodes", "2", "--eval-laps", "1",
+                                   "--seed", "100", "--threads", "1"])
+    for key in ("mean_turns_completed", "episodes_with_a_lap", "laps", "crashes"):
+        assert [row[key] for row in rows] == [row[key] for row in again], key
 
 
 @pytest.mark.parametrize("argv", [[], ["runs/x", "--rows", "x.csv"]])
