@@ -67,7 +67,11 @@ def read_rows(path):
         rows = list(reader)
     if tuple(reader.fieldnames or ()) == dqn_racer.EVALUATIONS:
         run = os.path.dirname(path) or "."
-        with open(os.path.join(run, "config.json")) as f:
+        config = os.path.join(run, "config.json")
+        if not os.path.isfile(config):
+            raise ValueError(f"{path!r} is a run's evaluations.csv, but {config!r} (its number "
+                             f"of episodes) is missing: read it in its run folder")
+        with open(config) as f:
             episodes = json.load(f)["episodes"]
         rows = [{"run": run, "episodes": episodes, **{key: row[key] for key in COLUMNS if key in row}}
                 for row in rows]

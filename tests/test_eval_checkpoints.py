@@ -90,6 +90,14 @@ def test_rows_of_a_runs_own_evaluations_csv(run_dir):
         assert [row[key] for row in rows] == [row[key] for row in again], key
 
 
+def test_an_evaluations_csv_away_from_its_run_is_refused(run_dir, tmp_path, capsys):
+    copy = tmp_path / "evaluations.csv"
+    copy.write_text((run_dir / "evaluations.csv").read_text())
+    with pytest.raises(SystemExit) as exit_info:
+        eval_checkpoints.main(["--rows", str(copy)])
+    assert exit_info.value.code == 2 and "config.json" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv", [[], ["runs/x", "--rows", "x.csv"]])
 def test_runs_or_rows_but_not_both(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
