@@ -10,6 +10,7 @@ over the steps) and the rest (env bookkeeping, Gymnasium wrappers).
     python bench/bench_sim.py            # about 13 s per env (10 s + 3 s breakdown)
     python bench/bench_sim.py --quick    # about 3 s per env
     python bench/bench_sim.py --profile  # also print the top of a cProfile of RacerTraffic-v0
+    python bench/bench_sim.py --parts    # also RacerTraffic-v0 without traffic / sprites / both
 """
 import argparse
 import cProfile
@@ -93,6 +94,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short runs (about 3 s per env)")
     parser.add_argument("--profile", action="store_true", help="cProfile RacerTraffic-v0")
+    parser.add_argument("--parts", action="store_true", help="also RacerTraffic-v0 without its "
+                        "traffic, without its roadside sprites and without both: what each costs")
     args = parser.parse_args()
     seconds = 2.0 if args.quick else 10.0
 
@@ -111,6 +114,14 @@ def main():
         print(f"{'CarRacing-v3':16s} {results['CarRacing-v3']:8.0f} steps/s (discrete, random)")
         for env_id in ("Racer-v0", "RacerTraffic-v0"):
             print(f"{env_id} / CarRacing-v3 = {results[env_id] / results['CarRacing-v3']:.1f}x")
+
+    if args.parts:
+        full = results["RacerTraffic-v0"]
+        for label, options in (("no traffic", {"traffic": 0}), ("no sprites", {"sprites": False}),
+                               ("neither", {"traffic": 0, "sprites": False})):
+            rate = steps_per_second(gym.make("RacerTraffic-v0", **options), seconds)
+            print(f"RacerTraffic-v0, {label:10s} {rate:8.0f} agent steps/s: what it leaves out "
+                  f"costs {1e6 / full - 1e6 / rate:.0f} us per step")
 
     if args.profile:
         env = gym.make("RacerTraffic-v0")
