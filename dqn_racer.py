@@ -596,7 +596,7 @@ def make_optimizer(args, params):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_env(args, render_mode=None, max_laps=None, start_position=0.0):
+def make_env(args, render_mode=None, max_laps=None):
     import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
 
     return gym.make("Racer-v0", track=args.track, track_seed=args.track_seed,
@@ -604,7 +604,7 @@ def make_env(args, render_mode=None, max_laps=None, start_position=0.0):
                     obs_mode=args.obs_mode,
                     obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
                     reward=args.reward, x_bound=args.x_bound, max_steps=args.max_episode_steps,
-                    max_laps=max_laps, start_position=start_position, render_mode=render_mode)
+                    max_laps=max_laps, render_mode=render_mode)
 
 
 def training_start_position(train_start, episode):
