@@ -607,7 +607,8 @@ class Renderer:
         pixels = columns * rows
         row_start = np.add.accumulate(per_row) - per_row
         column = np.arange(int(np.add.reduce(pixels)))
-        column -= (row_start - (run_start[:len(clip)]).repeat(rows)).repeat(per_row)
+        first_column = run_start[:len(clip)]  # each instance's first entry among the columns
+        column -= (row_start - first_column.repeat(rows)).repeat(per_row)
         key = row_key.repeat(per_row)
         key += column_key.take(column)
         return pixels, key
