@@ -123,8 +123,8 @@ class Args:
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)")
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay")
     rms_momentum: float = arg(0.95, "RMSProp momentum")
-    rms_eps: float = arg(0.01, "RMSProp epsilon, the original's 0.01 (torch adds it outside "
-                         "the sqrt, TensorFlow inside: see make_optimizer)")
+    rms_eps: float = arg(0.1, "RMSProp epsilon; torch adds it outside the sqrt, so 0.1 damps "
+                         "about as much as the paper's 0.01 inside TensorFlow's (make_optimizer)")
     max_grad_norm: float = arg(0.0, "clip the gradient norm to this (0: no clipping)")
     eval_every: int = arg(10_000, "training: every this many steps drive the greedy agent as "
                           "--eval does (seeds from --eval-seed) and keep the best as best.pt")
@@ -579,9 +579,10 @@ def make_optimizer(args, params):
     """RMSProp as in the paper (lr 1e-4, decay 0.95, momentum 0.95, eps 0.01), or Adam/Adagrad.
 
     torch's RMSprop divides by sqrt(mean square) + eps, TensorFlow's (the paper's) by
-    sqrt(mean square + eps). With eps = 0.01 the denominator is at least 0.01 in torch but at
-    least 0.1 in TensorFlow, so where gradients are small torch takes up to 10x larger steps;
-    --rms-eps 0.1 comes close to TensorFlow's damping.
+    sqrt(mean square + eps). The paper's eps = 0.01 keeps TensorFlow's denominator at least 0.1;
+    in torch it would allow 0.01, steps up to 10x larger where gradients are small. So the
+    default here is eps = 0.1: at least 0.1 too, and within a factor sqrt(2) of TensorFlow's
+    denominator everywhere (results/README.md, "RMSProp damping").
     """
     if args.optimizer == "rmsprop":
         return torch.optim.RMSprop(params, lr=args.learning_rate, alpha=args.rms_alpha,
