@@ -8,8 +8,11 @@
 Each --group LABEL GLOB is one curve: the runs (folders with a metrics.csv written by
 dqn_racer.py) matching GLOB, usually the same settings with different seeds. Every run's metric
 is averaged over its last --smooth episodes and put on a common grid of agent steps (the value
-of the latest episode that ended at or before each grid step), then the curve shows the mean over the group's runs and a band from the lowest
-to the highest run. Needs the `plots` extra (matplotlib).
+of the latest episode that ended at or before each grid step), then the curve shows the mean
+over the group's runs and a band from the lowest to the highest run. --until cuts every run at
+one step, so that short runs and the first part of long ones compare at equal steps. The script
+also prints, for each group, each run's mean of the metric over the episodes that ended in the
+last --window steps before the end. Needs the `plots` extra (matplotlib).
 """
 import argparse
 import csv
@@ -22,9 +25,10 @@ import numpy as np
 METRICS = ("rolling_reward", "episode_reward", "turns_completed", "loss", "mean_q", "epsilon")
 
 
-def read_metric(run_dir, metric):
+def read_metric(run_dir, metric, until=None):
     """(steps, values) of one run's metrics.csv, skipping episodes where the metric is empty
-    (loss and mean Q are empty before learning starts)."""
+    (loss and mean Q are empty before learning starts) and, given `until`, episodes that ended
+    after that step."""
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.isfile(path):
         raise ValueError(f"{run_dir!r} has no metrics.csv")
@@ -33,7 +37,7 @@ def read_metric(run_dir, metric):
         for row in csv.DictReader(f):
             if metric not in row:
                 raise ValueError(f"{path}: no column {metric!r}")
-            if row[metric] != "":
+            if row[metric] != "" and (until is None or int(row["step"]) <= until):
                 steps.append(int(row["step"]))
                 values.append(float(row[metric]))
     return np.array(steps), np.array(values)
@@ -53,10 +57,11 @@ def trailing_mean(values, window):
     return (sums[1:] - sums[starts]) / (np.arange(1, len(values) + 1) - starts)
 
 
-def group_curves(run_dirs, metric, points=200, smooth=1):
-    """(grid, mean, low, high) over the runs, on a grid up to the shortest run's last step;
-    each run's per-episode values are first averaged over its last `smooth` episodes."""
-    series = [read_metric(run_dir, metric) for run_dir in run_dirs]
+def group_curves(run_dirs, metric, points=200, smooth=1, until=None):
+    """(grid, mean, low, high) over the runs, on a grid up to the shortest run's last step
+    (at most `until`); each run's per-episode values are first averaged over its last `smooth`
+    episodes."""
+    series = [read_metric(run_dir, metric, until) for run_dir in run_dirs]
     series = [(s, trailing_mean(v, smooth)) for s, v in series if len(s)]
     if not series:
         raise ValueError(f"no run in {run_dirs} has values of {metric!r}")
@@ -68,6 +73,23 @@ def group_curves(run_dirs, metric, points=200, smooth=1):
         return grid, np.nanmean(curves, 0), np.nanmin(curves, 0), np.nanmax(curves, 0)
 
 
+def window_means(run_dirs, metric, window, until=None):
+    """(end, means): end is the shortest run's last step (at most `until`); means holds each
+    run's mean of the metric over its episodes that ended in (end - window, end]."""
+    series = [read_metric(run_dir, metric, until) for run_dir in run_dirs]
+    if not all(len(s) for s, _ in series):
+        raise ValueError(f"a run in {run_dirs} has no values of {metric!r}")
+    end = min(s[-1] for s, _ in series)
+    means = []
+    for steps, values in series:
+        inside = (steps > end - window) & (steps <= end)
+        if not inside.any():
+            raise ValueError(f"no episode ended in steps {end - window}-{end} of a run in "
+                             f"{run_dirs}: use a larger --window")
+        means.append(float(values[inside].mean()))
+    return end, means
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--group", nargs=2, action="append", metavar=("LABEL", "GLOB"),
@@ -76,8 +98,16 @@ def main(argv=None):
     parser.add_argument("--out", required=True, help="the PNG to write")
     parser.add_argument("--smooth", type=int, default=20,
                         help="average each run over its last N episodes first")
+    parser.add_argument("--until", type=int, default=None,
+                        help="cut every run at this agent step")
+    parser.add_argument("--window", type=int, default=5000,
+                        help="the printed summary averages episodes ending in the last N steps")
     parser.add_argument("--title", default="")
     args = parser.parse_args(argv)
+    if args.until is not None and args.until <= 0:
+        parser.error(f"--until must be a positive step, got {args.until}")
+    if args.window <= 0:
+        parser.error(f"--window must be positive, got {args.window}")
 
     import matplotlib
 
@@ -89,7 +119,11 @@ def main(argv=None):
         run_dirs = sorted(glob.glob(pattern))
         if not run_dirs:
             parser.error(f"--group {label}: no run folder matches {pattern!r}")
-        grid, mean, low, high = group_curves(run_dirs, args.metric, smooth=args.smooth)
+        grid, mean, low, high = group_curves(run_dirs, args.metric, smooth=args.smooth,
+                                             until=args.until)
+        end, means = window_means(run_dirs, args.metric, args.window, args.until)
+        print(f"{label}: {args.metric} over episodes ending in steps {end - args.window}-{end}: "
+              f"mean {np.mean(means):.3g}, runs " + ", ".join(f"{m:.3g}" for m in means))
         line, = ax.plot(grid, mean, label=f"{label} ({len(run_dirs)} runs)")
         ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("agent steps")

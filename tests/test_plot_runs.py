@@ -53,3 +53,23 @@ def test_writes_a_png(tmp_path):
     out = tmp_path / "fig.png"
     plot_runs.main(["--group", "demo", run, "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_until_cuts_every_run_at_one_step(tmp_path):
+    a = write_run(tmp_path / "a", [(0, 0.0, ""), (50, 1.0, 0.5), (100, 2.0, 0.25)])
+    b = write_run(tmp_path / "b", [(0, 2.0, ""), (50, 3.0, 1.5), (120, 9.0, 0.75)])
+    grid, mean, _, _ = plot_runs.group_curves([a, b], "rolling_reward", points=2, until=60)
+    assert grid.tolist() == [0, 50] and mean.tolist() == [1.0, 2.0], (
+        "episodes ending after step 60 are dropped, so both runs end at their step-50 episode")
+
+
+def test_window_means_average_the_last_steps_of_each_run(tmp_path):
+    a = write_run(tmp_path / "a", [(10, 4.0, ""), (80, 1.0, ""), (100, 2.0, "")])
+    b = write_run(tmp_path / "b", [(10, 6.0, ""), (70, 3.0, ""), (95, 5.0, ""), (150, 9.0, "")])
+    end, means = plot_runs.window_means([a, b], "rolling_reward", window=40)
+    assert end == 100, "the shortest run ends at step 100"
+    assert means == [1.5, 4.0], "a: episodes at 80 and 100; b: at 70 and 95 (150 is past the end)"
+    end, means = plot_runs.window_means([a, b], "rolling_reward", window=40, until=99)
+    assert end == 80 and means == [1.0, 3.0], "cut at 99: a ends at 80; a: 80, b: 70 in (40, 80]"
+    with pytest.raises(ValueError, match="larger --window"):
+        plot_runs.window_means([a, b], "rolling_reward", window=40, until=90)  # b ends at 70
