@@ -48,18 +48,26 @@ def arg(default, help, choices=None):
 @dataclass
 class Args:
     """All settings of a run. Defaults: the paper's best configuration (reward R2, 3 actions, RGB,
-    history 1, RMSProp lr 1e-4) with Double DQN and the true Huber loss, on Racer-v0.
+    history 1, lr 1e-4) with Double DQN and the true Huber loss, on Racer-v0.
 
-    Four defaults differ from the paper on purpose, because the default run is 300,000 steps:
-    - eps_decay_steps 150,000 and eps_end 0.05 (paper: 1 -> 0.1 over 500,000): with the paper's
-      schedule a 300k-step run still acts randomly 46% of the time at its end;
-    - target_period 2,000 updates (paper: 10,000): the paper's value copies the target net only
-      7 times in 300k steps (one copy per 40,000 agent steps), so the targets barely move;
-    - learning_starts 20,000 (paper: 50,000): one sixth of a 300k run spent on random play is a lot;
-    - replay_size 100,000 frames (paper: 300,000): 100k RGB 84x84 frames are 2.1 GB, so a run fits
-      in 4 GB of RAM; 300k frames (6.35 GB) still work with --replay-size 300000.
-    The paper's values: --eps-end 0.1 --eps-decay-steps 500000 --target-period 10000
-    --learning-starts 50000 --replay-size 300000.
+    Defaults that differ from the paper on purpose, each measured (tutorial.md, section 16;
+    results/README.md):
+    - optimizer adam (paper: RMSProp, momentum 0.95): the best weights of three Adam runs drove
+      a full lap in 10, 10 and 9 of 10 held-out episodes within 150,000 steps; RMSProp in 6, 9
+      and 10 within 200,000 (keep the paper's with --optimizer rmsprop; --rms-eps says why 0.1);
+    - eps_decay_steps 50,000 and eps_end 0.01 (paper: 1 -> 0.1 over 500,000): exploration ends
+      episodes within a few steps, so with the paper's schedule the replay holds almost nothing
+      but the first segments of the lap;
+    - target_period 250 updates (paper: 10,000): Q holds about one step of reward per copy of
+      the target net, and the paper's value copies it only a few times in a run;
+    - train_start random (paper: the start line): every curve is in the replay from the start;
+    - x_bound 1.0 (paper's code: 0.8, exactly where R2's outer lane ends): an episode ends when
+      the car leaves the road;
+    - learning_starts 20,000 (paper: 50,000) and replay_size 100,000 frames (paper: 300,000):
+      100k RGB 84x84 frames are 2.1 GB, so a run fits in 4 GB of RAM.
+    The paper's values: --optimizer rmsprop --rms-eps 0.1 --eps-end 0.1 --eps-decay-steps 500000
+    --target-period 10000 --train-start line --x-bound 0.8 --learning-starts 50000
+    --replay-size 300000.
     """
 
     # run
@@ -69,7 +77,7 @@ class Args:
     device: str = arg("auto", "torch device: auto (cuda if available), cpu or cuda",
                       ["auto", "cpu", "cuda"])
     threads: int = arg(0, "torch CPU threads (0: one per core)")
-    total_steps: int = arg(200_000, "agent steps to train for (one agent step = 4 game frames)")
+    total_steps: int = arg(150_000, "agent steps to train for (one agent step = 4 game frames)")
     checkpoint_every: int = arg(25_000, "save a checkpoint every this many agent steps")
     tensorboard: bool = arg(False, "also write TensorBoard scalars (needs the tensorboard package)")
     resume: str = arg("", "continue the stopped run in this folder (runs/<name>) exactly")
@@ -119,7 +127,8 @@ class Args:
     eps_end: float = arg(0.01, "final exploration epsilon (the paper: 0.1)")
     eps_decay_steps: int = arg(50_000, "agent steps over which epsilon falls linearly "
                                "(the paper: 500,000)")
-    optimizer: str = arg("rmsprop", "update rule", ["rmsprop", "adam", "adagrad"])
+    optimizer: str = arg("adam", "update rule (the paper: rmsprop; adam drove better here, see "
+                         "results/README.md)", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)")
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay")
     rms_momentum: float = arg(0.95, "RMSProp momentum")
@@ -576,7 +585,8 @@ def learn(q_net, target_net, optimizer, batch, args, device):
 
 
 def make_optimizer(args, params):
-    """RMSProp as in the paper (lr 1e-4, decay 0.95, momentum 0.95, eps 0.01), or Adam/Adagrad.
+    """Adam (the default, torch's betas and eps), RMSProp as in the paper (lr 1e-4, decay 0.95,
+    momentum 0.95, eps 0.01 in TensorFlow's formula) or Adagrad.
 
     torch's RMSprop divides by sqrt(mean square) + eps, TensorFlow's (the paper's) by
     sqrt(mean square + eps). The paper's eps = 0.01 keeps TensorFlow's denominator at least 0.1;
