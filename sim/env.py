@@ -252,10 +252,11 @@ class RacerEnv(gym.Env):
     def _frame(self, keys):
         """Three physics updates; the first collision among them, if any."""
         collision = None
-        player, half_lap = self.player, self.track.length / 2
+        step, track, player, traffic = physics.step, self.track, self.player, self.traffic
+        half_lap = track.length / 2
         for _ in range(PHYSICS_PER_FRAME):
             previous = player.position
-            hit = physics.step(self.track, player, self.traffic, keys)
+            hit = step(track, player, traffic, keys)
             collision = collision or hit
             if player.position < previous - half_lap:  # crossed the start line
                 self._wraps += 1

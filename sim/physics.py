@@ -91,9 +91,9 @@ class _TrafficPlan:
     within its segment), a car dz = speed * dt. With those bounds:
     - `steering`: cars that can be in the AI window and can meet a reason to steer (the player
       within 1..19 segments ahead, |offset| > 0.9, or a slower car within 1..19 segments ahead
-      that overlaps it now or can move sideways), each with its possible blockers (slower cars
-      that can come within 1..19 segments ahead of it), in creation order. All other cars'
-      offsets provably stay unchanged for these updates.
+      that overlaps it now or can move sideways), each with its speed, width and possible
+      blockers (slower cars that can come within 1..19 segments ahead of it), in creation
+      order. All other cars' offsets provably stay unchanged for these updates.
     - `close`: cars that can end an update in the player's segment (collision candidates).
     Everything is indexed into `index` (global car ids, ascending = creation order).
     """
@@ -148,13 +148,12 @@ class _TrafficPlan:
         overlapping = blocks & (np.abs(offset[candidates, None] - offset[None, :])
                                 <= (width[candidates, None] + width[None, :]) * 0.6)
         steering = reason | np.logical_or.reduce(overlapping, axis=1)
-        while True:
-            moves = np.zeros(len(pool), dtype=bool)
-            moves[candidates[steering]] = True
-            grown = steering | np.logical_or.reduce(blocks & moves, axis=1)
-            if np.array_equal(grown, steering):
+        count = np.count_nonzero(steering)
+        while True:  # add the candidates blocked by a steering one (its column of blocks)
+            steering |= np.logical_or.reduce(blocks[:, candidates[steering]], axis=1)
+            before, count = count, np.count_nonzero(steering)
+            if count == before:
                 break
-            steering = grown
         involved = close.copy()
         involved[candidates[steering]] = True
         involved |= np.logical_or.reduce(blocks[steering], axis=0)
@@ -162,15 +161,17 @@ class _TrafficPlan:
         position = dict(zip(members.tolist(), range(len(members))))
         self.index = pool[members]
         self.cars = self.index.tolist()
-        self.steering = [(position[k], []) for k in candidates[steering].tolist()]
-        for row, j in zip(*(a.tolist() for a in blocks[steering].nonzero())):
-            self.steering[row][1].append(position[j])  # row-major: creation order per car
-        self.close = [position[k] for k in close.nonzero()[0].tolist()]
         # the involved cars' constants and offsets as Python floats (offsets kept in step
         # with the array: only update_cars changes them)
         self.offsets = traffic.offset[self.index].tolist()
         self.speeds = traffic.speed[self.index].tolist()
         self.widths = SPRITE_WIDTHS[traffic.kind[self.index]].tolist()
+        # (car, speed, width, blockers) of each steering car
+        self.steering = [(position[k], self.speeds[position[k]], self.widths[position[k]], [])
+                         for k in candidates[steering].tolist()]
+        for row, j in zip(*(a.tolist() for a in blocks[steering].nonzero())):
+            self.steering[row][3].append(position[j])  # row-major: creation order per car
+        self.close = [position[k] for k in close.nonzero()[0].tolist()]
         # every car's z after 0..steps updates, row by row: one sequential accumulate makes
         # the same float additions as moving the cars update by update; the few cars that
         # pass the end of the track (z only grows) are redone from where they wrap
@@ -186,10 +187,9 @@ class _TrafficPlan:
                 rest[0] = column[crossed[0]] - track.length
                 column[crossed[0]:] = np.add.accumulate(rest)
                 crossed = (column >= track.length).nonzero()[0]
-        # the involved cars' rows as Python floats (and segments) for the AI loop
-        involved_z = table[:, self.index]
-        self.z_rows = involved_z.tolist()
-        self.seg_rows = (involved_z // SEGMENT_LENGTH).tolist()
+        # the involved cars' segments as Python numbers for the AI loop (their z only matters
+        # in a collision test, so update_cars reads it from the table then)
+        self.seg_rows = (table[:, self.index] // SEGMENT_LENGTH).tolist()
         self.dt = dt
         self.steps_left = steps
 
@@ -250,14 +250,15 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
     moved = []
     lookahead = AI_LOOKAHEAD  # locals: this loop is the hot spot of traffic
     window_end, behind_from = DRAW_DISTANCE + AI_LOOKAHEAD, n - AI_BEHIND
-    for k, blockers in plan.steering:  # creation order: later cars see earlier cars' new offsets
+    # creation order: later cars see earlier cars' new offsets
+    for k, speed, width, blockers in plan.steering:
         segment = segs[k]
         ahead = (segment - player_segment) % n
         if window_end <= ahead < behind_from:
             continue
-        speed, offset, width = speeds[k], offsets[k], widths[k]
+        offset = offsets[k]
         # the nearest obstacle 1..19 segments ahead; the player before the cars of its segment
-        nearest = (player_segment - segment) % n
+        nearest = -ahead % n
         if (0 < nearest < lookahead and speed > player_speed
                 and abs(player_x - offset) <= (PLAYER_W + width) * 0.6):
             obstacle_x, obstacle_speed = player_x, player_speed
@@ -279,12 +280,12 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
         moved.append(k)
     for k in moved:
         traffic.offset[plan.cars[k]] = offsets[k]
-    traffic.z = plan.z_table[done + 1]  # every car moved (a row of the plan's table)
-    zs, segs = plan.z_rows[done + 1], plan.seg_rows[done + 1]
+    traffic.z = zs = plan.z_table[done + 1]  # every car moved (a row of the plan's table)
+    segs = plan.seg_rows[done + 1]
     cars_here = []
     for k in plan.close:
         if segs[k] == player_segment:
-            cars_here.append((zs[k], offsets[k], speeds[k], widths[k]))
+            cars_here.append((float(zs[plan.cars[k]]), offsets[k], speeds[k], widths[k]))
     return cars_here
 
 

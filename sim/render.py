@@ -180,18 +180,19 @@ def project(road, position, player_x, width, height):
     ahead = slice(base, base + DRAW_DISTANCE)
 
     # x += dx; dx += curve, in the game's order (accumulate adds sequentially)
-    increments = np.empty(DRAW_DISTANCE)
-    increments[0] = -road.curve[base] * base_percent
-    increments[1:] = road.curve[base:base + DRAW_DISTANCE - 1]
-    dx = np.add.accumulate(increments)
-    x = np.empty(DRAW_DISTANCE)
-    x[0] = 0.0
-    np.add.accumulate(dx[:-1], out=x[1:])
+    dx = np.empty(DRAW_DISTANCE)
+    dx[0] = -road.curve[base] * base_percent
+    dx[1:] = road.curve[base:base + DRAW_DISTANCE - 1]
+    np.add.accumulate(dx, out=dx)
     # camera x, camera y and a row of ROAD_WIDTH: x, y and w are then one chain of array ops
     camera = np.empty((3, 2, DRAW_DISTANCE))
-    cam_x = player_x * ROAD_WIDTH - x          # the game's camX of p1; p2 uses cam_x - dx
-    np.negative(cam_x, out=camera[0, 0])
-    np.subtract(dx, cam_x, out=camera[0, 1])
+    # camera x: x - player_x ROAD_WIDTH at p1, that + dx at p2 (exactly the game's -camX and
+    # dx - camX: negating a difference only swaps its operands)
+    near_x = camera[0, 0]
+    near_x[0] = 0.0
+    np.add.accumulate(dx[:-1], out=near_x[1:])
+    near_x -= player_x * ROAD_WIDTH
+    np.add(dx, near_x, out=camera[0, 1])
     camera_y = camera[1]
     np.subtract(road.world_y[:, ahead], player_y + CAMERA_HEIGHT, out=camera_y)
     camera[2] = ROAD_WIDTH
@@ -251,10 +252,9 @@ def visible_segments(proj, height):
 
 def segment_clip(drawn, drawn_maxy, height, n):
     """The game's segment.clip of segments n: maxy when the road pass came to them."""
-    # clip of every n = 0..D-1: height up to the first drawn segment, then each drawn one's maxy
-    ends = np.array([-1] + drawn + [DRAW_DISTANCE - 1])
-    by_n = np.array([height] + drawn_maxy, dtype=np.float64).repeat(ends[1:] - ends[:-1])
-    return by_n.take(n)
+    # height before the first drawn segment, then the maxy of the last drawn one nearer than n
+    return np.array([height] + drawn_maxy, dtype=np.float64).take(
+        np.array(drawn, dtype=np.int64).searchsorted(n))
 
 
 def road_rows(proj, row_owner):
@@ -399,9 +399,9 @@ class Renderer:
         """Draw `track`'s roadside sprites from now on: the same road with a new sprite layout
         (a with_sprites copy), so the per-track road arrays and caches are kept."""
         same_road = track.n_segments == self.road.n_segments and all(
-            np.array_equal(a, b) for a, b in ((track.curve, self.track.curve),
-                                              (track.y1, self.track.y1),
-                                              (track.color, self.track.color)))
+            a is b or np.array_equal(a, b)  # a with_sprites copy shares the very arrays
+            for a, b in ((track.curve, self.track.curve), (track.y1, self.track.y1),
+                         (track.color, self.track.color)))
         if not same_road:
             raise ValueError(f"set_sprites needs the renderer's road; track {track.name!r} "
                              f"differs from {self.track.name!r}")
@@ -520,7 +520,8 @@ class Renderer:
         car_table[BOX.start] += traffic.offset.take(cars) * (ROAD_WIDTH * self.width / 2)
         car_table[ORDER] += cars - segment * SEGMENT_SLOTS
         table = np.concatenate((table, car_table), axis=1)
-        return table.take(table[ORDER].argsort(), axis=1)
+        # the keys are unique, so any sort gives this order; timsort merges the roadside run
+        return table.take(table[ORDER].argsort(kind="stable"), axis=1)
 
     def _player_pose(self, proj, player):
         """The player's sprite kind: turning while moving, uphill when its segment climbs."""
@@ -545,6 +546,7 @@ class Renderer:
             _, key = self._sample(np.array([[(self.width - w) / 2], [0.0], [w], [h]]),
                                   np.array([np.inf]), self.atlas.source_w[[kind]],
                                   np.array([kind * self.atlas.depth]), rows)
+            key.sort()  # row by row again (the pixel index is the key's high half)
             pixel, source = key >> 32, key & SOURCE_MASK
             opaque = self.atlas.opaque[source]
             row_start = np.searchsorted(pixel[opaque] // self.width, np.arange(rows + 1))
@@ -562,7 +564,8 @@ class Renderer:
         width and atlas kind * depth, on the first `screen_rows` rows of the screen; a pixel
         is covered when its centre is inside. Returns (pixels per instance, key) with key =
         pixel index << 32 | atlas index for every covered pixel, grouped by instance in order
-        (one packed array halves the gathers of the pixel expansion)."""
+        (one packed array halves the gathers of the pixel expansion), column by column within
+        an instance (its pixels are distinct, so their order does not matter)."""
         atlas = self.atlas
         origin, size = box[:2], box[2:]
         first = np.ceil(origin - 0.5)
@@ -576,6 +579,7 @@ class Renderer:
         end -= first  # covered columns, covered rows (whole numbers)
         np.maximum(end, 0, out=end)
         count = end.astype(np.int64)
+        count[1] *= count[0] > 0  # no rows for an instance with no column (off to the side)
         first = first.astype(np.int64)
         # mip level: the smallest reduction still at least as wide as the drawn sprite
         # (a kind's levels past its last repeat the last one in the atlas tables)
@@ -602,15 +606,19 @@ class Renderer:
         row_key = value[n_columns:] * (self.width << 32)
         row_key += atlas.base.take(level).repeat(rows)
         row_key += sampled[n_columns:] * level_size[0].repeat(rows)
-        # pixels: each covered row of an instance times that instance's covered columns
-        per_row = columns.repeat(rows)
+        # pixels: each covered column of an instance times that instance's covered rows
+        # (sprites are taller than wide: fewer, longer runs to repeat than row by row)
+        per_column = rows.repeat(columns)
         pixels = columns * rows
-        row_start = np.add.accumulate(per_row) - per_row
-        column = np.arange(int(np.add.reduce(pixels)))
-        first_column = run_start[:len(clip)]  # each instance's first entry among the columns
-        column -= (row_start - first_column.repeat(rows)).repeat(per_row)
-        key = row_key.repeat(per_row)
-        key += column_key.take(column)
+        column_start = np.add.accumulate(per_column) - per_column
+        # a pixel's row in row_key: its place in its column's run + its instance's first row
+        # (run_start counts from value[0], row_key from value[n_columns])
+        shift = column_start - run_start[len(clip):].repeat(columns)
+        shift += n_columns
+        row = np.arange(int(np.add.reduce(pixels)))
+        row -= shift.repeat(per_column)
+        key = column_key.repeat(per_column)
+        key += row_key.take(row)
         return pixels, key
 
     def _sprites(self, proj, drawn, drawn_maxy, table, player_pixels, out):

@@ -130,16 +130,14 @@ class Track:
     sections: list            # (first_segment, num_segments, curve) of every curve section
     curve_list: list = field(init=False, repr=False, compare=False)  # plain floats: numpy
     # scalar indexing would dominate the scalar physics loop
-    length: int = field(init=False, repr=False, compare=False)  # N * SEGMENT_LENGTH, read
-    # every physics update, so stored rather than computed
+    # N and N * SEGMENT_LENGTH, read every physics update, so stored rather than computed
+    n_segments: int = field(init=False, repr=False, compare=False)
+    length: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         self.curve_list = self.curve.tolist()
-        self.length = len(self.curve) * SEGMENT_LENGTH
-
-    @property
-    def n_segments(self):
-        return len(self.curve)
+        self.n_segments = len(self.curve)
+        self.length = self.n_segments * SEGMENT_LENGTH
 
 
 # --- easing (spec A3) ---
