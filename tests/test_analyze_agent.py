@@ -158,8 +158,8 @@ def test_experiments_readme_commands_parse_and_use_trained_runs(dqn):
             if not args.eval:
                 trained.add(args.run_name)
     assert {f"{name}_s1" for name in ("base", "fig6_r1", "fig6_r2", "lr_1e-3", "lr_1e-5",
-                                      "naive", "ddqn_per", "adam", "adagrad", "gray_h1",
-                                      "gray_h4")} == trained
+                                      "naive", "ddqn_per", "rmsprop", "adam", "adagrad",
+                                      "gray_h1", "gray_h4", "default")} == trained
     used = re.findall(r"runs/([\w.-]+?)(?:_s\*|_s1/best\.pt)", code.replace("$seed", "1"))
     assert len(used) > 20 and {f"{name}_s1" for name in used} <= trained, (
         "the plots, analyses and evaluations read runs that the page trains")
