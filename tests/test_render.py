@@ -1,5 +1,6 @@
 """The renderer (sim/render.py) against spec A8: geometry invariants, hills and clipping, sizes,
-determinism, and a slow per-segment reference of the game's projection and road pass."""
+determinism, and slow references: the game's projection and road pass one segment at a time,
+its sprite pass one sprite and one pixel at a time."""
 import math
 import pickle
 
@@ -10,8 +11,8 @@ from sim import render
 from sim.physics import PlayerState, Traffic
 from sim.render import Renderer, RoadArrays, project, road_rows, to_gray, visible_segments
 from sim.track import (CAMERA_DEPTH, CAMERA_HEIGHT, COLOR_DARK, COLOR_LIGHT, DRAW_DISTANCE,
-                       KIND, PLAYER_Z, ROAD_WIDTH, RUMBLE_LENGTH, SEGMENT_LENGTH, Track,
-                       make_track, with_sprites)
+                       KIND, PLAYER_Z, ROAD_WIDTH, RUMBLE_LENGTH, SEGMENT_LENGTH, SPRITE_NAMES,
+                       SPRITE_SIZES, Track, make_track, with_sprites)
 
 
 def hand_track(heights, sprites=(), curve=0.0):
@@ -237,6 +238,97 @@ def test_same_state_gives_the_same_frame():
     assert human.shape == (360, 480, 3)
     # traffic and sprites are drawn
     assert (Renderer(track, 84, 84).render(state, None) != a).any()
+
+
+# --- a slow, obvious reference: spec A8.6 one sprite and one pixel at a time -----------------
+def reference_sprite_pass(renderer, track, traffic, state, proj, drawn, drawn_maxy, out):
+    """Paint the roadside sprites, cars and player on `out` ((H, W) packed pixels) the way the
+    game does: segments from far (n = D-1) to near (n = 1), in each the cars (creation order),
+    its roadside sprites (placement order), then the player if it is there; every sprite is
+    projected at its place in its segment, clipped at the segment's maxy and sampled pixel by
+    pixel from its mip level, its opaque pixels painted over what is there."""
+    atlas, screen = renderer.atlas, proj.screen
+    height, width = out.shape
+    flat = out.reshape(-1)
+    half_road = ROAD_WIDTH * width / 2
+    _, player_pixel, player_source = renderer._player_pixels(proj, state)  # its cached pixels
+    n_segments = track.n_segments
+    segment_of_car = (traffic.z // SEGMENT_LENGTH).astype(int) if traffic is not None else []
+
+    def paint(n, kind, left, top, percent):
+        """A sprite of `kind` whose box, per unit of scale, is (left, top) and the kind's size,
+        at `percent` through segment n."""
+        scale, x, y = (screen[k, 0, n] + (screen[k, 1, n] - screen[k, 0, n]) * percent
+                       for k in range(3))
+        box_w, box_h = renderer.kind_size[:, kind]
+        left, top, w, h = left * scale + x, top * scale + y, box_w * scale, box_h * scale
+        clip = height  # maxy when the road pass reached segment n
+        for d, maxy in zip(drawn, drawn_maxy):
+            if d < n:
+                clip = maxy
+        bottom = min(top + h, clip)
+        reduce = max(SPRITE_SIZES[SPRITE_NAMES[kind]][0] / w, 1.0)
+        level = kind * atlas.depth + min(int(math.log2(reduce)), atlas.depth - 1)
+        level_w, level_h = atlas.size[:, level].tolist()
+        for row in range(height):
+            if not top <= row + 0.5 < bottom:
+                continue
+            source_row = min(int((row + 0.5 - top) * (level_h / h)), level_h - 1)
+            for column in range(width):
+                if not left <= column + 0.5 < left + w:
+                    continue
+                source_column = min(int((column + 0.5 - left) * (level_w / w)), level_w - 1)
+                source = atlas.base[level] + source_row * level_w + source_column
+                if atlas.opaque[source]:
+                    flat[row * width + column] = atlas.colour[source]
+
+    for n in range(DRAW_DISTANCE - 1, 0, -1):
+        segment = (proj.base + n) % n_segments
+        for car in np.flatnonzero(segment_of_car == segment):
+            kind = int(traffic.kind[car])
+            left = -renderer.kind_size[0, kind] / 2 + traffic.offset[car] * half_road
+            paint(n, kind, left, -renderer.kind_size[1, kind],
+                  traffic.z[car] % SEGMENT_LENGTH / SEGMENT_LENGTH)
+        first, last = track.sprite_start[segment], track.sprite_start[segment + 1]
+        for kind, offset in zip(track.sprite_kind[first:last], track.sprite_offset[first:last]):
+            kind = int(kind)
+            left = offset * half_road - renderer.kind_size[0, kind] * (offset < 0)
+            paint(n, kind, left, -renderer.kind_size[1, kind], 0.0)
+        if n == proj.player_n:
+            flat[player_pixel] = atlas.colour[player_source]
+    if proj.player_n == 0:
+        flat[player_pixel] = atlas.colour[player_source]
+
+
+@pytest.mark.parametrize("width,height", [(84, 84), (120, 90), (64, 48)])
+def test_sprite_pass_matches_slow_reference(width, height):
+    """Roadside sprites, cars and the player, drawn by the vectorised pass, are exactly the
+    slow reference's, on v4 (hills, palms at the start, the lap end) with traffic."""
+    rng = np.random.default_rng(width)
+    track = with_sprites(make_track("v4"), rng)
+    renderer = Renderer(track, width, height)
+    for position in (0.0, 3 * SEGMENT_LENGTH + 41.0, 60 * SEGMENT_LENGTH + 120.5,
+                     2310 * SEGMENT_LENGTH + 7.0, 4700 * SEGMENT_LENGTH + 199.0,
+                     track.length - 120 * SEGMENT_LENGTH + 3.5):
+        base = int(position // SEGMENT_LENGTH)
+        # 60 cars near the camera, one of them just in front of it (drawn after the player)
+        z = (base + rng.uniform(1, 150, 60)) * SEGMENT_LENGTH % track.length
+        z[0] = (base + 1.5) * SEGMENT_LENGTH % track.length
+        traffic = Traffic(z=z, offset=rng.uniform(-1.2, 1.2, 60), speed=np.full(60, 5000.0),
+                          kind=rng.choice([KIND[k] for k in ("CAR01", "CAR04", "SEMI", "TRUCK")],
+                                          60).astype(np.int16))
+        state = player(position, x=rng.uniform(-1, 1), steer=int(rng.integers(-1, 2)),
+                       bounce=rng.uniform(-1.5, 1.5))
+        proj = project(renderer.road, state.position, state.x, width, height)
+        drawn, drawn_maxy, owner = visible_segments(proj, height)
+        under = np.zeros((height, width), dtype=np.uint32)
+        renderer._road(proj, owner, under)  # the road under the sprites, as a frame has it
+        fast, slow = under.copy(), under.copy()
+        renderer._sprites(proj, drawn, drawn_maxy, renderer._instances(proj, traffic),
+                          renderer._player_pixels(proj, state), fast)
+        reference_sprite_pass(renderer, track, traffic, state, proj, drawn, drawn_maxy, slow)
+        assert (slow != under).sum() > 0.02 * width * height, position  # sprites were drawn
+        np.testing.assert_array_equal(fast, slow, err_msg=f"position {position}")
 
 
 def test_repeated_indices_in_one_assignment_keep_the_last_value():
