@@ -155,6 +155,7 @@ class RacerEnv(gym.Env):
                             ("render_width", render_width), ("render_height", render_height)):
             _check_positive_int(name, value)
         _check_positive_int("traffic", traffic, allow_zero=True)
+        _check_positive_int("track_seed", track_seed, allow_none=True, allow_zero=True)
         _check_positive_int("max_steps", max_steps, allow_none=True)
         _check_positive_int("max_laps", max_laps, allow_none=True)
         _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)

@@ -248,6 +248,7 @@ def test_render_human_view():
     ({"x_bound": -1.0}, "-1.0"), ({"reward_reduce": "max"}, "'max'"),
     ({"max_steps": 0}, "max_steps"), ({"traffic": -1}, "traffic"),
     ({"render_mode": "human"}, "'human'"), ({"reward_fn": 3}, "reward_fn"),
+    ({"track": "random", "track_seed": "a"}, "track_seed"), ({"track_seed": -1}, "-1"),
 ])
 def test_bad_arguments_raise_value_error_naming_the_value(kwargs, value):
     with pytest.raises(ValueError, match=value):
