@@ -23,6 +23,7 @@ import copy
 import csv
 import dataclasses
 import json
+import math
 import os
 import pickle
 import random
@@ -183,6 +184,10 @@ def validate(args):
             raise ValueError(f"--{f.name.replace('_', '-')} {getattr(args, f.name)!r} is unknown; "
                              f"choose one of {choices}")
 
+    for f in dataclasses.fields(Args):  # nan passes every comparison below, inf most of them
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"--{f.name.replace('_', '-')} must be a finite number, got {value}")
     positive = ("obs_size", "total_steps", "checkpoint_every", "max_episode_steps", "replay_size",
                 "batch_size", "train_frequency", "target_period", "eps_decay_steps",
                 "per_sort_every", "eval_every", "episodes", "eval_laps", "gif_steps")
@@ -190,7 +195,7 @@ def validate(args):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     for name in ("track_seed", "traffic", "learning_starts", "threads", "random_start_steps",
-                 "max_grad_norm", "seed", "eval_seed"):
+                 "max_grad_norm", "rms_eps", "seed", "eval_seed"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.reward not in sim.rewards.REWARDS:
@@ -207,7 +212,8 @@ def validate(args):
     if args.double and args.double_bug:
         raise ValueError("--double and --double-bug exclude each other: use --no-double "
                          "--double-bug for the original project's target")
-    for name in ("gamma", "eps_start", "eps_end", "per_alpha", "per_beta0"):
+    for name in ("gamma", "eps_start", "eps_end", "per_alpha", "per_beta0", "rms_alpha",
+                 "rms_momentum"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got "
                              f"{getattr(args, name)}")
