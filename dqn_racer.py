@@ -178,16 +178,16 @@ def validate(args):
     """Raise ValueError naming the first bad setting."""
     import sim.rewards
 
-    for f in dataclasses.fields(Args):  # argparse checks these too, Args(...) in code does not
-        choices = f.metadata["choices"]
-        if choices is not None and getattr(args, f.name) not in choices:
-            raise ValueError(f"--{f.name.replace('_', '-')} {getattr(args, f.name)!r} is unknown; "
+    for f in dataclasses.fields(Args):
+        value, choices = getattr(args, f.name), f.metadata["choices"]
+        # argparse checks choices too, Args(...) in code does not
+        if choices is not None and value not in choices:
+            raise ValueError(f"--{f.name.replace('_', '-')} {value!r} is unknown; "
                              f"choose one of {choices}")
-
-    for f in dataclasses.fields(Args):  # nan passes every comparison below, inf most of them
-        value = getattr(args, f.name)
+        # nan passes every comparison below, inf most of them
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"--{f.name.replace('_', '-')} must be a finite number, got {value}")
+
     positive = ("obs_size", "total_steps", "checkpoint_every", "max_episode_steps", "replay_size",
                 "batch_size", "train_frequency", "target_period", "eps_decay_steps",
                 "per_sort_every", "eval_every", "episodes", "eval_laps", "gif_steps")
