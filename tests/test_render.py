@@ -253,7 +253,7 @@ def reference_sprite_pass(renderer, track, traffic, state, proj, drawn, drawn_ma
     half_road = ROAD_WIDTH * width / 2
     _, player_pixel, player_source = renderer._player_pixels(proj, state)  # its cached pixels
     n_segments = track.n_segments
-    segment_of_car = (traffic.z // SEGMENT_LENGTH).astype(int) if traffic is not None else []
+    segment_of_car = (traffic.z // SEGMENT_LENGTH).astype(int)
 
     def paint(n, kind, left, top, percent):
         """A sprite of `kind` whose box, per unit of scale, is (left, top) and the kind's size,
