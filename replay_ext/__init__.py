@@ -9,13 +9,20 @@ rank at the top and are replayed soon; `sort()` repairs the approximation exactl
 
 Sampling: P(rank r) = r^-alpha / sum_{i<=N} i^-alpha. The probability mass is cut into
 batch_size segments of equal mass and one rank is drawn from each, so the marginal
-distribution over ranks is exactly P. Importance weights are (N P(i))^-beta normalised by the
-batch maximum, i.e. (rank / max rank in batch)^(alpha beta): the largest is exactly 1.
+distribution over ranks is exactly P. `sample(beta)` returns `Sample(ids, weights, ranks)`;
+the importance weights are (N P(i))^-beta normalised by the batch maximum, i.e.
+(rank / max rank in batch)^(alpha beta): the largest is exactly 1. The trainer's
+`importance_weights` (dqn_racer.py) is a deliberate Python copy of this formula for the
+exercise; tests check both agree (tests/test_dqn_per_math.py).
 
-update(), sample() and sort() release the GIL; an internal mutex makes a heap safe to share
-between threads. Bad input raises ValueError; an id outside [0, capacity) raises
-IdOutOfRangeError, which is both an IndexError and a ValueError.
+`state_dict()` gives the whole heap as plain values (numpy arrays, ints, a float, a str) and
+`RankBasedHeap.from_state_dict(state)` rebuilds it, checking every entry; the rebuilt heap
+samples exactly as the original would. Pickling (protocol 2 or higher) is built on them.
+
+update_priorities(), sample() and sort() release the GIL; an internal mutex makes a heap safe
+to share between threads. Bad input raises ValueError; an id outside [0, capacity) raises
+IdOutOfRangeError, which is both an IndexError and a ValueError. See README.md.
 """
-from ._rank_heap import IdOutOfRangeError, RankBasedHeap
+from ._rank_heap import IdOutOfRangeError, RankBasedHeap, Sample
 
-__all__ = ["RankBasedHeap", "IdOutOfRangeError"]
+__all__ = ["RankBasedHeap", "Sample", "IdOutOfRangeError"]

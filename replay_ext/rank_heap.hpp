@@ -10,7 +10,8 @@
 // Sampling: P(rank r) = r^-alpha / S(N) with S(n) = sum_{i<=n} i^-alpha (cached for the whole
 // capacity). The mass [0, S(N)) is cut into batch_size equal segments; segment j draws
 // u ~ U[j/k, (j+1)/k) * S(N) and takes the rank r with S(r-1) < u <= S(r). The union of the
-// segments is the whole mass, so the marginal over ranks is exactly P.
+// segments is the whole mass, so the marginal over ranks is exactly P. find_ranks() is a
+// branch-free fast path of that lookup; find_rank_reference() is the obvious std::lower_bound.
 #pragma once
 
 #include <algorithm>
@@ -94,20 +95,23 @@ public:
         sift_up(slot);
     }
 
-    // Priority of ids[i] becomes |td_errors[i]|. All inputs are checked before anything
-    // changes; a repeated id takes its last value.
-    void update(const int64_t* ids, const double* td_errors, int64_t n) {
+    // Priority of ids[i] becomes priorities[i] (= |TD error|, finite, >= 0). All inputs are
+    // checked before anything changes; a repeated id takes its last value. `name` is what error
+    // messages call the priorities.
+    void update_priorities(const int64_t* ids, const double* priorities, int64_t n,
+                           const std::string& name = "priorities") {
         for (int64_t i = 0; i < n; ++i) {
             if (ids[i] < 0 || ids[i] >= capacity_)
                 throw_out_of_range("ids[" + str(i) + "]", ids[i]);
             if (position_[ids[i]] < 0)
                 throw std::invalid_argument("ids[" + str(i) + "] = " + str(ids[i]) +
                                             " is not in the heap");
-            if (!std::isfinite(td_errors[i]))
-                throw std::invalid_argument("td_errors[" + str(i) + "] = " + str(td_errors[i]) +
-                                            " (id " + str(ids[i]) + ") is not finite");
+            if (!(std::isfinite(priorities[i]) && priorities[i] >= 0.0))
+                throw std::invalid_argument(name + "[" + str(i) + "] = " + str(priorities[i]) +
+                                            " (id " + str(ids[i]) +
+                                            ") is not a finite value >= 0");
         }
-        for (int64_t i = 0; i < n; ++i) set_priority(position_[ids[i]], std::fabs(td_errors[i]));
+        for (int64_t i = 0; i < n; ++i) set_priority(position_[ids[i]], priorities[i]);
     }
 
     // One draw per segment, in segment order. Writes batch_size ids, weights and 1-based ranks.
@@ -119,43 +123,60 @@ public:
         if (size() < batch_size_)
             throw std::invalid_argument("cannot sample a batch of " + str(batch_size_) +
                                         " from a heap of only " + str(size()) + " transitions");
-        const std::vector<int64_t>& bounds = segment_boundaries();
         const double total = prefix_mass_[size()];
         const double k = static_cast<double>(batch_size_);
-        int64_t longest = 1;
-        for (int64_t j = 0; j < batch_size_; ++j) {
-            // Same rounding as the cuts in segment_boundaries(), so u never leaves segment j's
-            // rank range; the final clamp only catches the top cut, which is N by definition.
+        // Same rounding as the cuts in segment_boundaries(), so u never leaves segment j's rank
+        // range (find_rank_reference's clamp only catches the top cut, which is N by definition).
+        for (int64_t j = 0; j < batch_size_; ++j)
             search_u_[j] = total * (static_cast<double>(j) + uniform01()) / k;
-            search_first_[j] = bounds[j];
-            search_length_[j] = bounds[j + 1] - bounds[j] + 1;
-            longest = std::max(longest, search_length_[j]);
-        }
-        // Binary search for the first r in segment j's range with S(r) >= u, all segments in
-        // lock step: the searches are independent, so their memory reads overlap instead of
-        // waiting for each other (S stops fitting in the cache at large capacities). A finished
-        // search (length 1) takes steps of 0.
-        for (int64_t remaining = longest; remaining > 1; remaining -= remaining / 2) {
-            for (int64_t j = 0; j < batch_size_; ++j) {
-                const int64_t half = search_length_[j] / 2;
-                const bool below = prefix_mass_[search_first_[j] + half] < search_u_[j];
-                search_first_[j] += half * below;  // arithmetic, not a (mispredicted) branch
-                search_length_[j] -= half;
-            }
-        }
+        find_ranks(search_u_.data(), ranks);
         int64_t max_rank = 1;
         for (int64_t j = 0; j < batch_size_; ++j) {
-            const int64_t first = search_first_[j];
-            const int64_t rank =
-                std::min(first + (prefix_mass_[first] < search_u_[j] ? 1 : 0), bounds[j + 1]);
-            ranks[j] = rank;
-            ids[j] = heap_[rank - 1].id;
-            max_rank = std::max(max_rank, rank);
+            ids[j] = heap_[ranks[j] - 1].id;
+            max_rank = std::max(max_rank, ranks[j]);
         }
         const double exponent = alpha_ * beta;
         for (int64_t j = 0; j < batch_size_; ++j)
             weights[j] = static_cast<float>(
                 std::pow(static_cast<double>(ranks[j]) / static_cast<double>(max_rank), exponent));
+    }
+
+    // The obvious rank lookup: the first rank r in [first, last] with S(r) >= u, i.e. the r with
+    // S(r-1) < u <= S(r); last when rounding puts u above S(last). find_ranks is its fast path;
+    // test_rank_heap.cpp checks that both give the same rank on many random and edge inputs.
+    int64_t find_rank_reference(double u, int64_t first, int64_t last) const {
+        const auto begin = prefix_mass_.begin();
+        return std::min<int64_t>(std::lower_bound(begin + first, begin + last + 1, u) - begin, last);
+    }
+
+    // ranks[j] = find_rank_reference(u[j], bounds[j], bounds[j + 1]) for every segment j, with
+    // bounds = segment_boundaries(). Fast path: instead of one std::lower_bound per segment (a
+    // chain of dependent, mispredicted branches), the batch_size binary searches run in lock
+    // step, branch-free. The searches are independent, so their memory reads overlap instead of
+    // waiting for each other (S stops fitting in the cache at large capacities).
+    void find_ranks(const double* u, int64_t* ranks) {
+        const std::vector<int64_t>& bounds = segment_boundaries();
+        // Per segment: search_first_ = the last r known to have S(r) < u (or the range start),
+        // search_length_ = how many candidates from there on are left.
+        int64_t longest = 1;
+        for (int64_t j = 0; j < batch_size_; ++j) {
+            search_first_[j] = bounds[j];
+            search_length_[j] = bounds[j + 1] - bounds[j] + 1;
+            longest = std::max(longest, search_length_[j]);
+        }
+        // A finished search (length 1) takes steps of 0 until the longest one is done.
+        for (int64_t remaining = longest; remaining > 1; remaining -= remaining / 2) {
+            for (int64_t j = 0; j < batch_size_; ++j) {
+                const int64_t half = search_length_[j] / 2;
+                const bool below = prefix_mass_[search_first_[j] + half] < u[j];
+                search_first_[j] += half * below;  // arithmetic, not a branch
+                search_length_[j] -= half;
+            }
+        }
+        for (int64_t j = 0; j < batch_size_; ++j) {
+            const int64_t first = search_first_[j];
+            ranks[j] = std::min(first + (prefix_mass_[first] < u[j] ? 1 : 0), bounds[j + 1]);
+        }
     }
 
     // bounds[j] = the rank holding the cut j/k of the mass (rule S(r-1) < cut <= S(r));
@@ -210,12 +231,14 @@ public:
             throw std::invalid_argument("state holds " + str(entries.size()) +
                                         " entries, more than capacity " + str(capacity));
         for (const Entry& entry : entries) {
-            heap.check_in_range(entry.id, "state id");
+            const std::string index = "[" + str(heap.size()) + "]";
+            heap.check_in_range(entry.id, "state ids" + index);
             if (heap.position_[entry.id] >= 0)
-                throw std::invalid_argument("state holds id " + str(entry.id) + " twice");
+                throw std::invalid_argument("state ids" + index + " = " + str(entry.id) +
+                                            " repeats an earlier id");
             if (!(std::isfinite(entry.priority) && entry.priority >= 0.0))
-                throw std::invalid_argument("state priority " + str(entry.priority) +
-                                            " is not a finite value >= 0");
+                throw std::invalid_argument("state priorities" + index + " = " +
+                                            str(entry.priority) + " is not a finite value >= 0");
             heap.position_[entry.id] = heap.size();
             heap.heap_.push_back(entry);
         }
@@ -225,12 +248,13 @@ public:
                                             str(slot));
         std::istringstream in(rng_state);
         in >> heap.rng_;
-        if (in.fail()) throw std::invalid_argument("state holds an unreadable RNG state");
+        if (in.fail() || !(in >> std::ws).eof())
+            throw std::invalid_argument("state holds an unreadable RNG state");
         return heap;
     }
 
 private:
-    void check_in_range(int64_t id, const char* name) const {
+    void check_in_range(int64_t id, const std::string& name) const {
         if (id < 0 || id >= capacity_) throw_out_of_range(name, id);
     }
 
@@ -292,7 +316,7 @@ private:
     std::vector<int64_t> boundaries_;    // valid while size() == boundaries_size_
     int64_t boundaries_size_ = -1;
     std::vector<double> search_u_;  // scratch of sample(): per segment the drawn mass u,
-    std::vector<int64_t> search_first_, search_length_;  // and its search range
+    std::vector<int64_t> search_first_, search_length_;  // and of find_ranks(): its search range
 };
 
 }  // namespace rank_heap

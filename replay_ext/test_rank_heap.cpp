@@ -49,7 +49,7 @@ static void test_random_operations() {
     const int64_t capacity = 200, batch = 8;
     RankHeap heap(capacity, 0.7, batch, 1);
     std::mt19937_64 rng(2);
-    std::uniform_real_distribution<double> td(-3.0, 3.0);
+    std::uniform_real_distribution<double> priority(0.0, 3.0);
     for (int step = 0; step < 3000; ++step) {
         heap.add(static_cast<int64_t>(rng() % capacity));
         CHECK(heap.max_priority() == heap.entries()[0].priority);
@@ -66,12 +66,12 @@ static void test_random_operations() {
                 max_weight = std::max(max_weight, weights[j]);
             }
             CHECK(max_weight == 1.0f);
-            std::vector<double> errors(batch);
-            for (double& error : errors) error = td(rng);
-            heap.update(ids.data(), errors.data(), batch);
+            std::vector<double> priorities(batch);
+            for (double& value : priorities) value = priority(rng);
+            heap.update_priorities(ids.data(), priorities.data(), batch);
             for (int64_t j = 0; j < batch; ++j)
                 if (std::count(ids.begin() + j + 1, ids.end(), ids[j]) == 0)  // last one wins
-                    CHECK(heap.priority(ids[j]) == std::fabs(errors[j]));
+                    CHECK(heap.priority(ids[j]) == priorities[j]);
         }
         if (step % 500 == 499) {
             heap.sort();
@@ -106,11 +106,11 @@ static void test_bad_input() {
     check_throws<std::invalid_argument>(
         [&] { heap.sample(0.5, ids.data(), weights.data(), ids.data()); });
     const int64_t absent = 4;
-    const double error = 1.0;
-    check_throws<std::invalid_argument>([&] { heap.update(&absent, &error, 1); });
+    const double one = 1.0;
+    check_throws<std::invalid_argument>([&] { heap.update_priorities(&absent, &one, 1); });
     const int64_t present = 3;
-    const double not_finite = std::nan("");
-    check_throws<std::invalid_argument>([&] { heap.update(&present, &not_finite, 1); });
+    for (const double bad : {std::nan(""), HUGE_VAL, -0.5})
+        check_throws<std::invalid_argument>([&] { heap.update_priorities(&present, &bad, 1); });
     CHECK(heap.priority(3) == 1.0);  // the failed updates changed nothing
 }
 
