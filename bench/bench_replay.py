@@ -33,17 +33,18 @@ class ReplayExtPeer:
         self.heap = RankBasedHeap(n, alpha=ALPHA, batch_size=BATCH, seed=0)
         for transition_id in range(n):
             self.heap.add(transition_id)
-        self.heap.update(np.arange(n), priorities)
+        self.heap.update_priorities(np.arange(n), priorities)
         self.heap.sort()
 
     def add(self, transition_id):
         self.heap.add(transition_id)
 
     def sample(self):
-        return self.heap.sample(BETA)
+        batch = self.heap.sample(BETA)
+        return batch.ids, batch.weights
 
-    def update(self, ids, td_errors):
-        self.heap.update(ids, td_errors)
+    def update_priorities(self, ids, priorities):
+        self.heap.update_priorities(ids, priorities)
 
 
 class CpprbPeer:
@@ -63,11 +64,13 @@ class CpprbPeer:
         batch = self.buffer.sample(BATCH, beta=BETA)
         return batch["indexes"], batch["weights"]
 
-    def update(self, ids, td_errors):
-        self.buffer.update_priorities(ids, np.abs(td_errors))
+    def update_priorities(self, ids, priorities):
+        self.buffer.update_priorities(ids, priorities)
 
 
-class PythonPeer:
+class PythonPeer(ReplayExtPeer):
+    """The same calls on PyRankHeap, which has RankBasedHeap's API."""
+
     name = "PyRankHeap (rank, pure-Python heap)"
 
     def __init__(self, n, priorities):
@@ -75,30 +78,20 @@ class PythonPeer:
         self.heap.heap = [[float(p), i] for i, p in enumerate(priorities)]
         self.heap.sort()  # a sorted array is a valid heap, and builds the position map
 
-    def add(self, transition_id):
-        self.heap.add(transition_id)
 
-    def sample(self):
-        ids, weights, _ = self.heap.sample(BETA)
-        return ids, weights
-
-    def update(self, ids, td_errors):
-        self.heap.update(ids, td_errors)
-
-
-def iterations_per_second(peer, n, td_errors, repeats):
+def iterations_per_second(peer, n, new_priorities, repeats):
     """The timed loop, the same for every peer; best of `repeats`."""
     best = float("inf")
     step = 0
     for _ in range(repeats):
         start = time.perf_counter()
-        for errors in td_errors:
+        for priorities in new_priorities:
             peer.add(step % n)
             ids, weights = peer.sample()
-            peer.update(ids, errors)
+            peer.update_priorities(ids, priorities)
             step += 1
         best = min(best, time.perf_counter() - start)
-    return len(td_errors) / best
+    return len(new_priorities) / best
 
 
 def sort_seconds(n, repeats, rng):
@@ -108,7 +101,7 @@ def sort_seconds(n, repeats, rng):
         heap.add(transition_id)
     best = float("inf")
     for _ in range(repeats):
-        heap.update(np.arange(n), rng.random(n))
+        heap.update_priorities(np.arange(n), rng.random(n))
         start = time.perf_counter()
         heap.sort()
         best = min(best, time.perf_counter() - start)
@@ -136,9 +129,9 @@ def main():
         results = {}
         for peer_class in peers:
             count = python_iterations if peer_class is PythonPeer else iterations
-            td_errors = rng.normal(size=(count, BATCH))
+            new_priorities = np.abs(rng.normal(size=(count, BATCH)))  # |TD errors|
             peer = peer_class(n, priorities)
-            results[peer_class] = iterations_per_second(peer, n, td_errors, repeats)
+            results[peer_class] = iterations_per_second(peer, n, new_priorities, repeats)
             del peer
         for peer_class, rate in results.items():
             ratio = f"{rate / results[CpprbPeer]:.2f}x" if CpprbPeer in results else "-"

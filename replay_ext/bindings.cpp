@@ -69,18 +69,22 @@ std::vector<T> copy_1d(const py::handle& values, const std::string& name, const 
     return std::vector<T>(converted.data(), converted.data() + converted.size());
 }
 
-// Priority of ids[i] becomes values[i]: what update_priorities and the deprecated update end in.
-// `name` is what error messages call the values.
-void set_priorities(LockedHeap& self, const py::handle& ids, const std::vector<double>& values,
-                    const std::string& name) {
+// Priority of ids[i] becomes values[i], or |values[i]| with `magnitudes`: what
+// update_priorities and the deprecated update end in. `name` is what error messages call them.
+void set_priorities(LockedHeap& self, const py::handle& ids, const py::handle& values,
+                    const std::string& name, bool magnitudes) {
     const std::vector<int64_t> id_copy = copy_1d<int64_t>(ids, "ids", "iu", "integers");
-    if (id_copy.size() != values.size())
+    std::vector<double> priorities = copy_1d<double>(values, name, "fiu", "real numbers");
+    if (id_copy.size() != priorities.size())
         throw std::invalid_argument("ids and " + name + " must have the same length, got " +
                                     std::to_string(id_copy.size()) + " and " +
-                                    std::to_string(values.size()));
+                                    std::to_string(priorities.size()));
+    if (magnitudes)
+        for (double& value : priorities) value = std::fabs(value);
+    const std::string checked_name = magnitudes ? "|" + name + "|" : name;
     without_gil(self, [&](RankHeap& heap) {
-        heap.update_priorities(id_copy.data(), values.data(), static_cast<int64_t>(values.size()),
-                               name);
+        heap.update_priorities(id_copy.data(), priorities.data(),
+                               static_cast<int64_t>(priorities.size()), checked_name);
     });
 }
 
@@ -97,6 +101,11 @@ std::pair<py::array_t<int64_t>, py::array_t<double>> entry_arrays(const RankHeap
         priority_out[slot] = entries[slot].priority;
     }
     return {ids, priorities};
+}
+
+std::pair<py::array_t<int64_t>, py::array_t<double>> locked_entry_arrays(LockedHeap& self) {
+    std::lock_guard<std::mutex> lock(self.mutex);
+    return entry_arrays(self.heap);
 }
 
 py::dict state_dict(LockedHeap& self) {
@@ -213,9 +222,7 @@ PYBIND11_MODULE(_rank_heap, m) {
         .def(
             "update_priorities",
             [](LockedHeap& self, const py::object& ids, const py::object& priorities) {
-                set_priorities(self, ids,
-                               copy_1d<double>(priorities, "priorities", "fiu", "real numbers"),
-                               "priorities");
+                set_priorities(self, ids, priorities, "priorities", false);
             },
             py::arg("ids"), py::arg("priorities"),
             "Set the priority of each id (|TD error|: finite, >= 0); all checked before anything "
@@ -228,10 +235,7 @@ PYBIND11_MODULE(_rank_heap, m) {
                                  "update_priorities(ids, np.abs(td_errors))",
                                  1) < 0)
                     throw py::error_already_set();
-                std::vector<double> magnitudes =
-                    copy_1d<double>(td_errors, "td_errors", "fiu", "real numbers");
-                for (double& value : magnitudes) value = std::fabs(value);
-                set_priorities(self, ids, magnitudes, "|td_errors|");
+                set_priorities(self, ids, td_errors, "td_errors", true);
             },
             py::arg("ids"), py::arg("td_errors"),
             "Deprecated alias of update_priorities(ids, np.abs(td_errors)), kept for old scripts.")
@@ -271,20 +275,10 @@ PYBIND11_MODULE(_rank_heap, m) {
         .def_property_readonly("capacity", locked(&RankHeap::capacity))
         .def_property_readonly("alpha", locked(&RankHeap::alpha))
         .def_property_readonly("batch_size", locked(&RankHeap::batch_size))
-        .def(
-            "heap_ids",
-            [](LockedHeap& self) {
-                std::lock_guard<std::mutex> lock(self.mutex);
-                return entry_arrays(self.heap).first;
-            },
-            "Ids in heap-array order (slot 0 first).")
-        .def(
-            "heap_priorities",
-            [](LockedHeap& self) {
-                std::lock_guard<std::mutex> lock(self.mutex);
-                return entry_arrays(self.heap).second;
-            },
-            "Priorities in heap-array order (slot 0 first).")
+        .def("heap_ids", [](LockedHeap& self) { return locked_entry_arrays(self).first; },
+             "Ids in heap-array order (slot 0 first).")
+        .def("heap_priorities", [](LockedHeap& self) { return locked_entry_arrays(self).second; },
+             "Priorities in heap-array order (slot 0 first).")
         .def("position", locked(&RankHeap::position), py::arg("id"),
              "Heap slot of id, or -1 when it is not in the heap.")
         .def("priority", locked(&RankHeap::priority), py::arg("id"),

@@ -1,5 +1,6 @@
 // Standalone test of rank_heap.hpp (no Python): heap and position-map invariants after random
-// operations, sort order, sampling ranges, weights and bad input. Exit status 0 = all passed.
+// operations, sort order, sampling ranges, weights, the fast rank lookup against the obvious
+// one, restore and bad input. Exit status 0 = all passed.
 //   g++ -std=c++17 -O1 -Wall -Wextra -I replay_ext replay_ext/test_rank_heap.cpp -o test_rank_heap
 #include <algorithm>
 #include <cmath>
@@ -94,6 +95,54 @@ static void test_boundaries_by_hand() {
     CHECK(heap.segment_boundaries() == grown);
 }
 
+// find_ranks (the lock-step fast path) must give exactly find_rank_reference's rank (the
+// obvious std::lower_bound) for masses anywhere in each segment, on the prefix sums S(r) of its
+// ranks, one ulp either side of them, and just outside the segment.
+static void test_fast_rank_lookup_equals_reference() {
+    struct Case {
+        int64_t capacity, batch;
+        double alpha;
+    };
+    const Case cases[] = {{1, 1, 0.7},  {33, 32, 0.7},  {64, 16, 0.0},
+                          {50, 8, 1.0}, {1000, 32, 0.7}, {100000, 64, 0.5}};
+    std::mt19937_64 rng(3);
+    std::uniform_real_distribution<double> unit(0.0, 1.0);
+    int64_t compared = 0;
+    for (const Case& c : cases) {
+        RankHeap heap(c.capacity, c.alpha, c.batch, 0);
+        std::vector<double> sums{0.0};  // S(r), summed in the header's order
+        for (int64_t r = 1; r <= c.capacity; ++r)
+            sums.push_back(sums.back() + std::pow(static_cast<double>(r), -c.alpha));
+        for (int64_t id = 0; id < c.capacity; ++id) {
+            heap.add(id);
+            const int64_t n = heap.size();
+            if (n < c.batch || (n > 200 && n % 997 != 0 && n != c.capacity)) continue;
+            const std::vector<int64_t> bounds = heap.segment_boundaries();
+            const double total = sums[n];
+            std::vector<double> u(c.batch);
+            std::vector<int64_t> ranks(c.batch);
+            for (int trial = 0; trial < 40; ++trial) {
+                for (int64_t j = 0; j < c.batch; ++j) {
+                    const int64_t first = bounds[j], last = bounds[j + 1];
+                    const int64_t r = first + static_cast<int64_t>(rng() % (last - first + 1));
+                    const double k = static_cast<double>(c.batch);
+                    switch (trial % 5) {
+                        case 0: u[j] = total * (static_cast<double>(j) + unit(rng)) / k; break;
+                        case 1: u[j] = sums[r]; break;
+                        case 2: u[j] = std::nextafter(sums[r], 0.0); break;
+                        case 3: u[j] = std::nextafter(sums[r], HUGE_VAL); break;
+                        default: u[j] = (trial % 2 ? sums[first - 1] : sums[last] * 1.01); break;
+                    }
+                }
+                heap.find_ranks(u.data(), ranks.data());
+                for (int64_t j = 0; j < c.batch; ++j, ++compared)
+                    CHECK(ranks[j] == heap.find_rank_reference(u[j], bounds[j], bounds[j + 1]));
+            }
+        }
+    }
+    CHECK(compared > 100000);
+}
+
 static void test_bad_input() {
     check_throws<std::invalid_argument>([] { RankHeap(0, 0.7, 1, 0); });
     check_throws<std::invalid_argument>([] { RankHeap(10, 1.5, 2, 0); });
@@ -129,11 +178,14 @@ static void test_restore() {
     broken.front().priority = -1.0;
     check_throws<std::invalid_argument>(
         [&] { RankHeap::restore(50, 0.7, 4, broken, heap.rng_state()); });
+    check_throws<std::invalid_argument>(
+        [&] { RankHeap::restore(50, 0.7, 4, heap.entries(), heap.rng_state() + " 7"); });
 }
 
 int main() {
     test_random_operations();
     test_boundaries_by_hand();
+    test_fast_rank_lookup_equals_reference();
     test_bad_input();
     test_restore();
     if (failures == 0) std::printf("test_rank_heap: all checks passed\n");

@@ -11,6 +11,8 @@ Both use the order of rank_heap.hpp: higher priority first, ties by the smaller 
 import bisect
 import random
 
+from replay_ext import Sample
+
 
 def sort_key(priority, transition_id):
     """Ascending sort key of the heap order."""
@@ -52,9 +54,9 @@ class SortedReference:
     def add(self, transition_id):
         self.priorities[transition_id] = self.max_priority
 
-    def update(self, ids, td_errors):
-        for transition_id, td_error in zip(ids, td_errors):
-            self.priorities[int(transition_id)] = abs(float(td_error))
+    def update_priorities(self, ids, priorities):
+        for transition_id, priority in zip(ids, priorities):
+            self.priorities[int(transition_id)] = float(priority)
 
     def sorted_ids(self):
         return sorted(self.priorities, key=lambda i: sort_key(self.priorities[i], i))
@@ -89,11 +91,11 @@ class PyRankHeap:
         self.heap[slot][0] = priority
         self._sift_up(slot)
 
-    def update(self, ids, td_errors):
-        for transition_id, td_error in zip(ids, td_errors):
+    def update_priorities(self, ids, priorities):
+        for transition_id, priority in zip(ids, priorities):
             slot = self.position[int(transition_id)]
             old = self.heap[slot][0]
-            self.heap[slot][0] = abs(float(td_error))
+            self.heap[slot][0] = float(priority)
             if self._before(self.heap[slot], [old, int(transition_id)]):
                 self._sift_up(slot)
             else:
@@ -111,7 +113,7 @@ class PyRankHeap:
         return self.boundaries
 
     def sample(self, beta):
-        """(ids, weights, ranks) as lists: one rank per segment."""
+        """Sample(ids, weights, ranks) of lists: one rank per segment."""
         bounds = self.segment_boundaries()
         total, k = self.sums[len(self.heap)], self.batch_size
         ranks = []
@@ -121,7 +123,7 @@ class PyRankHeap:
             ranks.append(min(rank, bounds[j + 1]))
         max_rank = max(ranks)
         weights = [(rank / max_rank) ** (self.alpha * beta) for rank in ranks]
-        return [self.heap[rank - 1][1] for rank in ranks], weights, ranks
+        return Sample([self.heap[rank - 1][1] for rank in ranks], weights, ranks)
 
     @staticmethod
     def _before(a, b):

@@ -1,17 +1,17 @@
 """replay_ext.RankBasedHeap sampling: segment boundaries, the marginal rank distribution,
-one draw per segment, importance weights, small and growing heaps."""
+one draw per segment, the Sample it returns, importance weights, small and growing heaps."""
 import numpy as np
 import pytest
 
 from reference_rank_heap import segment_boundaries
-from replay_ext import RankBasedHeap
+from replay_ext import RankBasedHeap, Sample
 
 
 def filled_heap(n, capacity=None, alpha=0.7, batch_size=32, seed=0):
     heap = RankBasedHeap(capacity or n, alpha=alpha, batch_size=batch_size, seed=seed)
     for transition_id in range(n):
         heap.add(transition_id)
-    heap.update(np.arange(n), np.random.default_rng(seed).normal(size=n))
+    heap.update_priorities(np.arange(n), np.random.default_rng(seed).exponential(size=n))
     return heap
 
 
@@ -68,8 +68,7 @@ def test_marginal_rank_distribution_is_p(n, k):
     heap = filled_heap(n, alpha=0.7, batch_size=k, seed=5)
     counts = np.zeros(n)
     for _ in range(batches):
-        _, _, ranks = heap.sample(0.5, return_ranks=True)
-        np.add.at(counts, ranks - 1, 1)
+        np.add.at(counts, heap.sample(0.5).ranks - 1, 1)
     expected = batches * k * probabilities(n, 0.7)
     chi_square = np.sum((counts - expected) ** 2 / expected)
     # Stratification lowers the variance below multinomial, so this bound is conservative.
@@ -84,7 +83,9 @@ def test_one_draw_per_segment_in_segment_order():
     bounds = heap.segment_boundaries()
     array_ids = heap.heap_ids()
     for _ in range(200):
-        ids, weights, ranks = heap.sample(0.4, return_ranks=True)
+        batch = heap.sample(0.4)
+        assert type(batch) is Sample and Sample._fields == ("ids", "weights", "ranks")
+        ids, weights, ranks = batch
         assert ids.dtype == np.int64 and weights.dtype == np.float32 and ranks.dtype == np.int64
         assert ids.shape == weights.shape == ranks.shape == (32,)
         assert np.all(bounds[:-1] <= ranks) and np.all(ranks <= bounds[1:])
@@ -98,7 +99,7 @@ def test_weights_match_formula(alpha, beta):
     heap = filled_heap(n, alpha=alpha, batch_size=16, seed=4)
     p = probabilities(n, alpha)
     for _ in range(20):
-        _, weights, ranks = heap.sample(beta, return_ranks=True)
+        _, weights, ranks = heap.sample(beta)
         raw = (n * p[ranks - 1]) ** -beta
         np.testing.assert_allclose(weights, raw / raw.max(), rtol=1e-6)
         np.testing.assert_allclose(weights, (ranks / ranks.max()) ** (alpha * beta), rtol=1e-6)
@@ -117,7 +118,7 @@ def test_works_at_n_equal_batch_size_and_while_growing():
         assert len(heap) == n
         bounds = heap.segment_boundaries()
         assert bounds.tolist() == segment_boundaries(n, k, 0.7)  # refreshed, never stale
-        _, weights, ranks = heap.sample(0.5, return_ranks=True)
+        _, weights, ranks = heap.sample(0.5)
         assert np.all(bounds[:-1] <= ranks) and np.all(ranks <= bounds[1:])
         assert 1 <= ranks.min() and ranks.max() <= n and weights.max() == 1.0
 
@@ -136,16 +137,16 @@ def test_boundaries_refresh_after_growth():
 def test_single_slot_heap():
     heap = RankBasedHeap(1, batch_size=1)
     heap.add(0)
-    ids, weights, ranks = heap.sample(1.0, return_ranks=True)
-    assert (ids.tolist(), weights.tolist(), ranks.tolist()) == ([0], [1.0], [1])
+    batch = heap.sample(1.0)
+    assert (batch.ids.tolist(), batch.weights.tolist(), batch.ranks.tolist()) == ([0], [1.0], [1])
     assert heap.segment_boundaries().tolist() == [1, 1]
 
 
 def test_same_seed_same_samples_other_seed_differs():
-    draws = [filled_heap(300, seed=0).sample(0.5)[0].tolist() for _ in range(2)]
+    draws = [filled_heap(300, seed=0).sample(0.5).ids.tolist() for _ in range(2)]
     other = RankBasedHeap(300, seed=1)
     for transition_id in range(300):
         other.add(transition_id)
-    other.update(np.arange(300), np.random.default_rng(0).normal(size=300))
+    other.update_priorities(np.arange(300), np.random.default_rng(0).exponential(size=300))
     assert draws[0] == draws[1]
-    assert other.sample(0.5)[0].tolist() != draws[0]
+    assert other.sample(0.5).ids.tolist() != draws[0]
