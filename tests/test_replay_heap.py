@@ -3,7 +3,9 @@ against the pure-Python models in reference_rank_heap.py, max priority, re-add, 
 update alias, state_dict / from_state_dict and pickling."""
 import copy
 import io
+import pathlib
 import pickle
+import re
 import threading
 
 import numpy as np
@@ -284,3 +286,11 @@ def test_threads_sharing_one_heap_keep_it_valid():
     for thread in threads:
         thread.join()
     assert_valid_heap(heap)
+
+
+def test_readme_example_runs(tmp_path, monkeypatch):
+    readme = pathlib.Path(__file__).resolve().parents[1] / "replay_ext" / "README.md"
+    example = re.search(r"```python\n(.*?)```", readme.read_text(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)  # it writes heap.npz
+    exec(compile(example, str(readme), "exec"), {})
+    assert (tmp_path / "heap.npz").exists()
