@@ -25,13 +25,14 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 
 
 def bare_steps_per_second(args, steps):
     """(steps per wall second, steps per CPU second) of only the network work: act every step,
     learn every train_frequency steps."""
     device = torch.device("cpu")
-    config = dqn_racer.network_config(args)
+    config = plumbing.network_config(args)
     q_net = dqn_racer.make_network(config, device)
     target_net = dqn_racer.make_network(config, device)
     optimizer = dqn_racer.make_optimizer(args, q_net.parameters())
@@ -95,7 +96,7 @@ def main():
             learning_starts=cli.learning_starts, replay_size=cli.learning_starts + cli.steps,
             eps_decay_steps=1, checkpoint_every=10 ** 9, prioritized=prioritized,
             threads=cli.threads, track=cli.track)
-        dqn_racer.seed_everything(args.seed, torch.device("cpu"), args.threads)
+        plumbing.seed_everything(args.seed, torch.device("cpu"), args.threads)
         for repeat in range(cli.repeats):
             bare, bare_cpu = bare_steps_per_second(args, cli.steps)
             loop, loop_cpu, network_share = loop_steps_per_second(args)

@@ -31,6 +31,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 
 MIN_TSNE_STATES = 5  # t-SNE needs a perplexity below the number of points
 
@@ -191,7 +192,7 @@ def plot_saliency(plt, frames, maps, captions, title, path):
 
 def main(argv=None):
     # One parser for the analysis' options and dqn_racer's flags, so they mix in any order.
-    parser = dqn_racer.build_parser()
+    parser = plumbing.build_parser(dqn_racer.Args)
     parser.description = __doc__.splitlines()[0]
     own = parser.add_argument_group("analysis (every other option is a dqn_racer.py flag)")
     own.add_argument("checkpoint", help="a .pt file written by dqn_racer.py")
@@ -212,18 +213,18 @@ def main(argv=None):
                                    "saliency_frames")})
     args = dqn_racer.Args(**given)
     try:
-        dqn_racer.validate(args)
+        plumbing.validate(args)
         if known.max_points < MIN_TSNE_STATES:
             raise ValueError(f"--max-points must be >= {MIN_TSNE_STATES}, got {known.max_points}")
         if known.saliency_frames <= 0:
             raise ValueError(f"--saliency-frames must be > 0, got {known.saliency_frames}")
         if known.thumbnails < 0:
             raise ValueError(f"--thumbnails must be >= 0, got {known.thumbnails}")
-        weights, saved = dqn_racer.load_weights(known.checkpoint)
-        dqn_racer.check_compatible(saved, given, f"checkpoint {known.checkpoint!r}")
+        weights, saved = plumbing.load_weights(known.checkpoint)
+        plumbing.check_compatible(saved, given, f"checkpoint {known.checkpoint!r}")
     except ValueError as error:
         parser.error(str(error))
-    args = dataclasses.replace(args, **{key: saved[key] for key in dqn_racer.NETWORK_KEYS})
+    args = dataclasses.replace(args, **{key: saved[key] for key in plumbing.NETWORK_KEYS})
 
     import matplotlib
 
@@ -231,9 +232,9 @@ def main(argv=None):
     import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
-    device = dqn_racer.select_device(args.device)
-    dqn_racer.seed_everything(args.seed, device, args.threads)
-    q_net = dqn_racer.make_network(dqn_racer.network_config(args), device)
+    device = plumbing.select_device(args.device)
+    plumbing.seed_everything(args.seed, device, args.threads)
+    q_net = dqn_racer.make_network(plumbing.network_config(args), device)
     q_net.load_state_dict(weights)
     q_net.eval()
     recording = Recording()
@@ -275,7 +276,7 @@ def main(argv=None):
                   f"bottom: saliency |dQ(s, a) / d pixel|, max over channels\n{label}",
                   paths["saliency"])
 
-    analysis = {"checkpoint": known.checkpoint, "config": dqn_racer.network_config(args),
+    analysis = {"checkpoint": known.checkpoint, "config": plumbing.network_config(args),
                 "seed": args.seed, "states": n_states, "action_names": list(names),
                 "action_shares": dict(zip(names, shares.tolist())),
                 "mean_max_q": float(max_q.mean()), "tsne_states": len(sample),

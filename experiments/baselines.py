@@ -22,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 from sim.track import PLAYER_Z, SEGMENT_LENGTH  # noqa: E402
 
 LOOKAHEAD = 20       # segments ahead whose mean curve sets the target
@@ -66,10 +67,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", choices=["random", "scripted"], required=True)
     known, rest = parser.parse_known_args(argv)
-    trainer_parser = dqn_racer.build_parser()
+    trainer_parser = plumbing.build_parser(dqn_racer.Args)
     args = dqn_racer.Args(**vars(trainer_parser.parse_args(rest)))
     try:
-        dqn_racer.validate(args)
+        plumbing.validate(args)
     except ValueError as error:
         trainer_parser.error(str(error))
     if known.policy == "random":

@@ -26,6 +26,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 
 COLUMNS = ("run", "step", "episodes", "mean_turns_completed", "episodes_with_a_lap", "laps",
            "crashes", "car_collisions", "off_road", "laps_driven", "car_collisions_per_lap",
@@ -60,12 +61,12 @@ def evaluate_run(run_dir, flags):
 
 def read_rows(path):
     """The rows of a --csv file, numbers as numbers (a column an older file lacks stays out).
-    A run's own evaluations.csv (the trainer's greedy evaluations, dqn_racer.EVALUATIONS) is
+    A run's own evaluations.csv (the trainer's greedy evaluations, plumbing.EVALUATIONS) is
     read too: its run is its folder and its episodes are the run's --episodes."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         rows = list(reader)
-    if tuple(reader.fieldnames or ()) == dqn_racer.EVALUATIONS:
+    if tuple(reader.fieldnames or ()) == plumbing.EVALUATIONS:
         run = os.path.dirname(path) or "."
         config = os.path.join(run, "config.json")
         if not os.path.isfile(config):

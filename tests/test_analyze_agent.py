@@ -9,6 +9,8 @@ import sys
 
 import numpy as np
 import pytest
+
+import trainer_plumbing as plumbing
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -153,8 +155,8 @@ def test_experiments_readme_commands_parse_and_use_trained_runs(dqn):
     for argv in commands:
         assert (ROOT / argv[1]).is_file(), f"no script {argv[1]}"
         if argv[1] == "dqn_racer.py":
-            args = dqn.Args(**vars(dqn.build_parser().parse_args(argv[2:])))
-            dqn.validate(args)
+            args = dqn.Args(**vars(plumbing.build_parser(dqn.Args).parse_args(argv[2:])))
+            plumbing.validate(args)
             if not args.eval:
                 trained.add(args.run_name)
     assert {f"{name}_s1" for name in ("base", "fig6_r1", "fig6_r2", "lr_1e-3", "lr_1e-5",

@@ -44,11 +44,12 @@ def test_importance_weights_match_the_cpp_heap(dqn):
     heap = RankBasedHeap(200, alpha=0.7, batch_size=16, seed=3)
     for i in range(200):
         heap.add(i)
-    heap.update(np.arange(200, dtype=np.int64), np.random.default_rng(0).normal(size=200))
+    heap.update_priorities(np.arange(200, dtype=np.int64),
+                           np.abs(np.random.default_rng(0).normal(size=200)))
     for beta in (0.5, 0.75, 1.0):
-        _, heap_weights, ranks = heap.sample(beta, return_ranks=True)
-        assert dqn.importance_weights(ranks, heap.alpha, beta) == pytest.approx(
-            heap_weights, rel=1e-5), "importance_weights must equal the heap's own weights"
+        drawn = heap.sample(beta)
+        assert dqn.importance_weights(drawn.ranks, heap.alpha, beta) == pytest.approx(
+            drawn.weights, rel=1e-5), "importance_weights must equal the heap's own weights"
 
 
 def test_prioritized_replay_returns_importance_weights_of_its_ranks(dqn):
@@ -60,7 +61,7 @@ def test_prioritized_replay_returns_importance_weights_of_its_ranks(dqn):
     replay.heap.sort()
     reference = pickle.loads(pickle.dumps(replay.heap))  # the same heap and RNG state
     batch = replay.sample(8, beta=0.6)
-    ids, heap_weights, ranks = reference.sample(0.6, return_ranks=True)
+    ids, heap_weights, ranks = reference.sample(0.6)
     assert np.array_equal(batch.ids, ids)
     assert batch.weights == pytest.approx(dqn.importance_weights(ranks, 0.7, 0.6)), (
         "PrioritizedReplay.sample must weight its batch with importance_weights of the ranks")

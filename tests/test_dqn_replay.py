@@ -162,7 +162,7 @@ def test_prioritized_replay_samples_only_complete_transitions(dqn, history):
                 "importance weights are normalised so the largest in a batch is 1")
             assert np.all((batch.weights > 0) & (batch.weights <= 1.0)), (
                 "importance weights lie in (0, 1]")
-            replay.update_priorities(batch.ids, rng.normal(size=8))
+            replay.update_priorities(batch.ids, np.abs(rng.normal(size=8)))
 
     play(replay, reference, 400, rng, on_add=sample_and_update)
 
@@ -175,7 +175,7 @@ def test_prioritized_replay_prefers_large_td_errors(dqn):
         replay.add(frame(k), 0, 0.0, False, episode_start=False)
     slots = np.arange(1, capacity)
     replay.update_priorities(slots, np.full(capacity - 1, 0.01))
-    replay.update_priorities(np.array([17]), np.array([-50.0]))  # |TD error| is the priority
+    replay.update_priorities(np.array([17]), np.abs(np.array([-50.0])))  # |TD error| is the priority
     replay.heap.sort()
     counts = np.zeros(capacity)
     for _ in range(200):

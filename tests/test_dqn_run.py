@@ -11,6 +11,8 @@ import time
 
 import numpy as np
 import pytest
+
+import trainer_plumbing as plumbing
 import torch
 from PIL import Image
 
@@ -28,8 +30,8 @@ def metrics_rows(run_dir):
 
 
 def same_weights(dqn, path_a, path_b):
-    a, _ = dqn.load_weights(str(path_a))
-    b, _ = dqn.load_weights(str(path_b))
+    a, _ = plumbing.load_weights(str(path_a))
+    b, _ = plumbing.load_weights(str(path_b))
     return a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
 
 
@@ -50,12 +52,12 @@ def test_run_writes_config_metrics_and_checkpoints(dqn, smoke_run):
     assert summary["step"] == 300 and summary["updates"] == (300 - 100) // 4
     config = json.loads((run_dir / "config.json").read_text())
     assert config["track"] == "easy" and config["obs_size"] == 36 and config["run_name"] == "smoke"
-    for name in ("step_150.pt", "step_300.pt", "last.pt", "best.pt", "resume.state"):
+    for name in ("step_150.pt", "step_300.pt", "last.pt", "best.pt", "resume.pt"):
         assert (run_dir / name).is_file(), f"a run must write {name}"
     rows = metrics_rows(run_dir)
     assert rows, "metrics.csv must hold one row per finished episode"
     header = list(csv.reader(open(run_dir / "metrics.csv")))[0]
-    assert header == list(dqn.METRICS)
+    assert header == list(plumbing.METRICS)
     steps = [int(row["step"]) for row in rows]
     assert steps == sorted(steps) and steps[-1] <= 300
     learning = [row for row in rows if row["loss"] != ""]
@@ -66,7 +68,7 @@ def test_run_writes_config_metrics_and_checkpoints(dqn, smoke_run):
     assert written["step"] == 300 and written["wall_seconds"] > 0
     assert written["peak_rss_mb"] is None or written["peak_rss_mb"] > 50, (
         "summary.json reports the peak memory in MiB (torch alone needs more than 50)")
-    weights, saved = dqn.load_weights(str(run_dir / "last.pt"))
+    weights, saved = plumbing.load_weights(str(run_dir / "last.pt"))
     assert saved["obs_size"] == 36 and saved["history"] == 1 and saved["action_set"] == "3"
 
 
@@ -114,12 +116,12 @@ def test_best_pt_holds_the_weights_that_drove_furthest(dqn, smoke_run):
     rows = evaluation_rows(run_dir)
     assert [int(row["step"]) for row in rows] == [200, 300], (
         "learning starts after step 100: evaluations at steps 200 and 300 (--eval-every 100)")
-    assert list(rows[0]) == list(dqn.EVALUATIONS)
+    assert list(rows[0]) == list(plumbing.EVALUATIONS)
     scores = [float(row["mean_turns_completed"]) for row in rows]
-    weights, saved = dqn.load_weights(str(run_dir / "best.pt"))
+    weights, saved = plumbing.load_weights(str(run_dir / "best.pt"))
     assert saved["step"] == int(rows[scores.index(max(scores))]["step"])
     args = dqn.Args(**saved["args"])
-    q_net = dqn.make_network(dqn.network_config(args), torch.device("cpu"))
+    q_net = dqn.make_network(plumbing.network_config(args), torch.device("cpu"))
     q_net.load_state_dict(weights)
     again = dqn.greedy_evaluation(q_net, args, torch.device("cpu"))
     assert again["mean_turns_completed"] == max(scores)
@@ -154,10 +156,10 @@ def test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run(dqn, tmp_
         time.sleep(0.05)
     process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=300)
-    assert process.returncode == 0, f"Ctrl-C must save and exit cleanly; output:\n{output}"
-    if "interrupted" not in output:
+    if process.returncode == 0 and "interrupted" not in output:
         pytest.skip("the run finished before Ctrl-C arrived (machine too fast for this test)")
-    assert (tmp_path / "stopped" / "resume.state").is_file()
+    assert process.returncode == 130, f"Ctrl-C must save and exit with 130; output:\n{output}"
+    assert (tmp_path / "stopped" / "resume.pt").is_file()
     resumed = dqn.main(["--resume", str(tmp_path / "stopped")])
     assert resumed["step"] == reference["step"] == 1000
     assert metrics_rows(tmp_path / "stopped") == metrics_rows(tmp_path / "whole"), (
@@ -175,7 +177,7 @@ def test_other_options_train_and_resume(dqn, tmp_path, flags):
     summary = train(dqn, tmp_path, "options", "--total-steps", "160", "--checkpoint-every", "80",
                     *flags)
     assert summary["updates"] == (160 - 100) // 4
-    _, saved = dqn.load_weights(str(tmp_path / "options" / "last.pt"))
+    _, saved = plumbing.load_weights(str(tmp_path / "options" / "last.pt"))
     given = dict(zip(flags[::2], flags[1::2]))
     assert saved["history"] == int(given.get("--history", 1))
     assert saved["action_set"] == given.get("--action-set", "3")
@@ -240,10 +242,25 @@ def test_eval_loads_a_weights_only_checkpoint(dqn, tmp_path):
     config = {"action_set": "3", "obs_mode": "gray", "obs_size": 36, "history": 4}
     net = dqn.make_network(config, torch.device("cpu"))
     path = tmp_path / "racer.pt"
-    torch.save({"model": net.state_dict(), "config": config}, path)
+    plumbing.save_verified(str(path), "checkpoint", {"model": net.state_dict(), "config": config})
     summary = dqn.main(["--eval", str(path), "--episodes", "1", "--track", "easy",
                         "--eval-laps", "1", "--threads", "1"])
     assert summary["config"] == config, "eval must build the network the checkpoint was made for"
+
+
+def test_old_format_checkpoint_is_refused_and_can_be_upgraded(dqn, capsys, tmp_path):
+    """A weights file of format 1 (no version, no checksum) is refused with the command that
+    converts it; the converted file evaluates."""
+    config = {"action_set": "3", "obs_mode": "rgb", "obs_size": 36, "history": 1}
+    old, new = tmp_path / "old.pt", tmp_path / "new.pt"
+    torch.save({"model": dqn.make_network(config, torch.device("cpu")).state_dict(),
+                "config": config}, old)
+    code, err = run_main(dqn, capsys, ["--eval", str(old)])
+    assert code == 2 and "format version" in err and "upgrade" in err
+    plumbing.main(["upgrade", str(old), str(new)])
+    summary = dqn.main(["--eval", str(new), "--episodes", "1", "--track", "easy",
+                        "--eval-laps", "1", "--threads", "1"])
+    assert summary["config"] == config
 
 
 def run_main(dqn, capsys, argv):
@@ -275,7 +292,7 @@ def run_main(dqn, capsys, argv):
     (["--learning-starts", "10"], "--learning-starts"),
     (["--double", "--double-bug"], "--double-bug"),
     (["--eval", "no/such/checkpoint.pt"], "does not exist"),
-    (["--resume", "no/such/run"], "no resume.state"),
+    (["--resume", "no/such/run"], "config.json is missing"),
 ])
 def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, message):
     code, err = run_main(dqn, capsys, argv)
@@ -289,7 +306,7 @@ def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, me
 def test_validate_checks_choices_of_args_built_in_code(dqn, field, value):
     """Args(...) built in a notebook skips argparse: validate() must still name the bad value."""
     with pytest.raises(ValueError, match=f"--{field.replace('_', '-')} '{value}'"):
-        dqn.validate(dqn.Args(**{field: value}))
+        plumbing.validate(dqn.Args(**{field: value}))
 
 
 def test_incompatible_checkpoint_is_refused(dqn, capsys, smoke_run):
@@ -311,7 +328,7 @@ def test_resume_refuses_a_run_of_another_version(dqn, capsys, smoke_run, tmp_pat
     by name, not with a TypeError."""
     old = tmp_path / "old"
     old.mkdir()
-    (old / "resume.state").write_bytes(b"")
+    (old / "resume.pt").write_bytes(b"")
     config = json.loads((smoke_run[0] / "smoke" / "config.json").read_text())
     config["best_window"] = config.pop("eval_every")
     (old / "config.json").write_text(json.dumps(config))

@@ -5,6 +5,8 @@ import pathlib
 import re
 import shlex
 
+import trainer_plumbing as plumbing
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 CI = (ROOT / ".ci" / "run").read_text()
@@ -29,7 +31,7 @@ def test_readme_has_code_blocks_with_commands():
 
 
 def test_trainer_commands_parse_with_the_scripts_parser(dqn, capsys):
-    parser = dqn.build_parser()
+    parser = plumbing.build_parser(dqn.Args)
     bad = []
     for command in trainer_commands():
         argv = shlex.split(command)[2:]
@@ -46,7 +48,7 @@ def test_trainer_commands_parse_with_the_scripts_parser(dqn, capsys):
 
 def test_documented_options_are_flags(dqn):
     # "--help lists every option of the paper as a flag (reward R1/R2, 3 or 9 actions, ...)"
-    flags = dqn.build_parser()._option_string_actions
+    flags = plumbing.build_parser(dqn.Args)._option_string_actions
     for flag in ("--reward", "--action-set", "--obs-mode", "--history", "--double",
                  "--prioritized", "--loss", "--optimizer", "--learning-rate", "--track",
                  "--traffic", "--checkpoint-every", "--resume", "--eval", "--episodes", "--seed",
@@ -55,11 +57,11 @@ def test_documented_options_are_flags(dqn):
 
 
 def test_documented_run_files_are_the_ones_written(dqn):
-    documented = set(re.findall(r"`([\w<>]+\.(?:json|csv|pt|state))`", README))
-    assert {"config.json", "metrics.csv", "last.pt", "best.pt", "resume.state"} <= documented
-    source = pathlib.Path(dqn.__file__).read_text()
+    documented = set(re.findall(r"`([\w<>]+\.(?:json|csv|pt|npy))`", README))
+    assert {"config.json", "metrics.csv", "last.pt", "best.pt", "resume.pt"} <= documented
+    source = pathlib.Path(dqn.__file__).read_text() + pathlib.Path(plumbing.__file__).read_text()
     for name in documented - {"summary.json"}:
-        written = name.replace("<N>", "{run.step}")
+        written = name.replace("<N>", "{state.step}")
         assert f'"{name}"' in source or f'"{written}"' in source or f"{written}" in source, (
             f"the README says a run writes {name}, but dqn_racer.py never names it")
 
@@ -71,7 +73,7 @@ def test_documented_metrics_columns_are_written(dqn):
               "rolling reward over 1,000 steps": "rolling_reward", "mean Q": "mean_q",
               "loss": "loss", "ε": "epsilon", "turns completed": "turns_completed",
               "laps": "laps", "steps/s": "steps_per_second", "episode": "episode"}
-    unknown = [c for c in documented if column.get(c) not in dqn.METRICS]
+    unknown = [c for c in documented if column.get(c) not in plumbing.METRICS]
     assert not unknown, f"README documents metrics.csv columns it does not write: {unknown}"
 
 
@@ -114,7 +116,7 @@ def test_the_shipped_agent_loads_and_drives(dqn, tmp_path):
     """The README's first command after the install: checkpoints/racer.pt, weights only, <= 8 MB."""
     path = ROOT / "checkpoints" / "racer.pt"
     assert path.stat().st_size <= 8 * 2**20, "the shipped checkpoint must stay <= 8 MB"
-    weights, config = dqn.load_weights(str(path))
+    weights, config = plumbing.load_weights(str(path))
     assert set(weights) == set(dqn.make_network(config, dqn.torch.device("cpu")).state_dict())
     gif = tmp_path / "drive.gif"
     summary = dqn.main(["--eval", str(path), "--episodes", "1", "--eval-laps", "1",

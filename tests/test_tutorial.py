@@ -10,12 +10,14 @@ import sys
 
 import numpy as np
 import pytest
+
+import trainer_plumbing as plumbing
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TUTORIAL = (ROOT / "tutorial.md").read_text()
 README = (ROOT / "README.md").read_text()
-PYTHON_SOURCES = [ROOT / "dqn_racer.py", *sorted((ROOT / "sim").glob("*.py")),
+PYTHON_SOURCES = [ROOT / "dqn_racer.py", ROOT / "trainer_plumbing.py", *sorted((ROOT / "sim").glob("*.py")),
                   *sorted((ROOT / "replay_ext").glob("*.py")), ROOT / "tests" / "silent_bugs.py",
                   ROOT / "tools" / "silent_bug_lab.py"]
 CPP_SOURCES = sorted((ROOT / "replay_ext").glob("*.hpp")) + sorted(
@@ -204,7 +206,7 @@ def test_tests_named_in_the_tutorial_exist(collected_ids):
 
 
 def test_dqn_racer_flags_named_in_the_tutorial_exist(dqn):
-    known = set(dqn.build_parser()._option_string_actions) | PYTEST_OPTIONS
+    known = set(plumbing.build_parser(dqn.Args)._option_string_actions) | PYTEST_OPTIONS
     flags = {flag for span in SPANS for flag in re.findall(r"(?<![\w-])--[a-z][\w-]*", span)}
     assert "--target-period" in flags
     assert not flags - known, f"tutorial.md names flags that do not exist: {sorted(flags - known)}"
