@@ -104,6 +104,13 @@ def flag(name):
     return name.replace("_", "-")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad input is one line naming the problem (and exit code 2), not the usage screen."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 class PaperPreset(argparse.Action):
     """--preset paper: sets the paper's values where it stands; flags after it override them."""
 
@@ -115,7 +122,7 @@ class PaperPreset(argparse.Action):
 
 def build_parser(args_class):
     """An argparse parser with one --flag per field of args_class; bools get --flag / --no-flag."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         description=(args_class.__doc__ or "").split("\n\n")[0],
         argument_default=argparse.SUPPRESS, formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="--preset paper sets these values of the paper (flags after it override them):\n"
