@@ -47,34 +47,35 @@ EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shel
 # ---------------------------------------------------------------------------------------------
 
 RESULTS = "results/README.md"
+LESSON = "tutorial.md#16-making-it-drive-what-mattered"
 PAPER_SETTINGS = (
     ("optimizer", "rmsprop", "Adam's best weights drove full laps on more seeds within 150k steps",
-     f"{RESULTS}#optimizers"),
+     f"{RESULTS}#adam-instead-of-rmsprop-the-default-run-three-seeds"),
     ("rms_momentum", 0.95, "same value (used by RMSProp only)", "paper, Methods"),
     ("rms_alpha", 0.95, "same value (used by RMSProp only)", "original_game.md B8"),
     ("rms_eps", 0.1, "same damping: TensorFlow's 0.01 inside the square root is about torch's 0.1 "
-     "outside it", f"{RESULTS}#rmsprop-damping"),
+     "outside it", f"{RESULTS}#rmsprop-damping-eps-01-against-001-three-seeds"),
     ("learning_rate", 1e-4, "same value (the paper's best, Figures 7 and 8)",
-     f"{RESULTS}#the-papers-experiments"),
+     f"{RESULTS}#figures-7-and-8-learning-rates-1e-3-1e-4-1e-5"),
     ("replay_size", 300_000, "100k RGB frames are 2.1 GB: a run fits in 4 GB of memory",
      "BENCHMARKS.md"),
     ("learning_starts", 50_000, "learning starts sooner; 20k random steps already reach every curve",
-     f"{RESULTS}#default-run"),
+     LESSON),
     ("eps_start", 1.0, "same value", "original_game.md B8"),
     ("eps_end", 0.1, "greedier at the end: exploring at 0.1 ends most episodes within a few "
-     "curves", f"{RESULTS}#default-run"),
+     "curves", LESSON),
     ("eps_decay_steps", 500_000, "with 500k a 150k-step run explores at 0.73 to its end and the "
-     "replay holds little but the first curves", f"{RESULTS}#default-run"),
+     "replay holds little but the first curves", LESSON),
     ("target_period", 10_000, "counted in gradient updates, as the paper's code (40,000 agent "
-     "steps); 250 copies the target about 130 times in 150k steps, 10,000 three times", f"{RESULTS}#default-run"),
+     "steps); 250 copies the target about 130 times in 150k steps, 10,000 three times", LESSON),
     ("loss", "paper", "eq. (5) has no 1/2: its gradient jumps from 2 down to 1 where x crosses 1; "
      "Huber's is continuous", "tutorial.md#7-the-loss-eq-5-huber-and-not-quite-huber"),
     ("train_start", "line", "random starts put every curve in the replay from the start",
-     f"{RESULTS}#mixed-starts"),
+     f"{RESULTS}#mixed-starts---train-start-mixed-seeds-3-and-1"),
     ("x_bound", 0.8, "the paper's code ended an episode where R2's outer lane ends, not at the "
      "road's edge", "original_game.md B11"),
     ("total_steps", 300_000, "150k steps reach full laps on this CPU in about half an hour",
-     f"{RESULTS}#default-run"),
+     LESSON),
     ("max_episode_steps", 0, "0 = no limit, as the paper; 5,000 steps cut an endless episode "
      "(truncation bootstraps)", "tutorial.md#2-q-learning-eqs-1-3"),
 )

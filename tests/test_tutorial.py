@@ -248,3 +248,22 @@ def test_projection_worked_example():
             f"{half_width}, centre 240; got row {y[n]}, half width {w[n]}, centre {x[n]}")
     # the last drawn segment, 59,800 units ahead: 180 + 0.839 * 1000 * 180 / 59800 = 182.5
     assert y[-1] == 183, "the far end of the road lies just below the horizon (row 180)"
+
+
+def test_the_paper_settings_table_is_the_preset(dqn):
+    """Section 11's table lists every setting --preset paper sets, with the paper's value and
+    today's default, in the order of trainer_plumbing.PAPER_SETTINGS."""
+    rows = re.findall(r"^\| (\d+) \| `--([\w-]+)` \| ([^|]+) \| ([^|]+) \|", TUTORIAL, re.M)
+    defaults = dqn.Args()
+    expected = [(str(number), name.replace("_", "-"), str(paper), str(getattr(defaults, name)))
+                for number, (name, paper, _, _) in enumerate(plumbing.PAPER_SETTINGS, 1)]
+    assert [tuple(cell.strip() for cell in row) for row in rows] == expected, (
+        "tutorial section 11's table must match PAPER_SETTINGS and the Args defaults")
+    anchors = {ROOT / "results" / "README.md": None, ROOT / "tutorial.md": None}
+    for path in anchors:
+        anchors[path] = {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+                         for h in re.findall(r"^#+ (.+)$", path.read_text(), re.M)}
+    for _, _, _, evidence in plumbing.PAPER_SETTINGS:
+        if "#" in evidence:
+            file, anchor = evidence.split("#")
+            assert anchor in anchors[ROOT / file], f"{evidence}: no such section"

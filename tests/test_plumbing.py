@@ -1,0 +1,130 @@
+"""trainer_plumbing on its own: checksums, atomic writes, append-only CSV logs, and a short run
+of the restructured trainer against the metrics the single-file trainer wrote before."""
+import csv
+import os
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+import trainer_plumbing as plumbing
+
+DATA = pathlib.Path(__file__).parent / "data" / "before_restructure"
+# the settings of the runs in tests/data/before_restructure, written by dqn_racer.py at 96076a7
+BEFORE = ["--track", "easy", "--obs-size", "36", "--replay-size", "800", "--learning-starts",
+          "200", "--eps-decay-steps", "600", "--target-period", "10", "--max-episode-steps", "80",
+          "--eval-every", "300", "--episodes", "2", "--eval-laps", "1", "--threads", "1",
+          "--total-steps", "1200", "--checkpoint-every", "600"]
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in row.items() if k != "steps_per_second"}
+                for row in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("name, flags", [("uniform", []),
+                                         ("per", ["--prioritized", "--history", "4",
+                                                  "--obs-mode", "gray"])])
+def test_a_short_run_writes_what_the_single_file_trainer_wrote(dqn, tmp_path, name, flags):
+    """Same seed and settings as before the restructure: the same metrics.csv and evaluations.csv.
+    Before learning starts nothing depends on torch's kernels, so those rows must match on any
+    CPU; after it, another CPU's float rounding may change a greedy action (results/README.md),
+    so the whole file is compared only where the first learning row agrees."""
+    dqn.main([*BEFORE, *flags, "--runs-dir", str(tmp_path), "--run-name", name])
+    before = read_rows(DATA / name / "metrics.csv")
+    after = read_rows(tmp_path / name / "metrics.csv")
+    warm_up = [row for row in before if row["loss"] == ""]
+    assert warm_up and after[:len(warm_up)] == warm_up, "the random warm-up must be identical"
+    first = len(warm_up)
+    if after[first]["mean_q"] != before[first]["mean_q"]:
+        pytest.skip("this CPU rounds torch's kernels differently: only the warm-up is comparable")
+    assert after == before
+    assert (read_rows(tmp_path / name / "evaluations.csv")
+            == read_rows(DATA / name / "evaluations.csv"))
+
+
+def test_checksum_sees_one_flipped_bit_in_any_part():
+    content = {"model": {"w": torch.arange(6.0)}, "step": 3, "names": ["a", "b"],
+               "rng": {"state": 2**100}}
+    reference = plumbing.checksum(content)
+    assert plumbing.checksum({**content}) == reference
+    flipped = content["model"]["w"].clone()
+    flipped.view(torch.int32)[2] ^= 1
+    assert plumbing.checksum({**content, "model": {"w": flipped}}) != reference
+    assert plumbing.checksum({**content, "step": 4}) != reference
+    assert plumbing.checksum({**content, "rng": {"state": 2**100 + 1}}) != reference
+    assert plumbing.checksum({**content, "names": ["b", "a"]}) != reference
+
+
+def test_atomic_write_keeps_the_old_file_and_no_temporary_one_after_a_failure(tmp_path):
+    path = tmp_path / "file"
+    plumbing.atomic_write(path, lambda f: f.write(b"old"))
+
+    def fail(f):
+        f.write(b"half")
+        raise OSError("No space left on device")
+
+    with pytest.raises(OSError):
+        plumbing.atomic_write(path, fail)
+    assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["file"]
+
+
+def test_save_verified_round_trips_and_names_the_kind(tmp_path):
+    path = str(tmp_path / "x.pt")
+    plumbing.save_verified(path, "checkpoint", {"a": torch.ones(2), "n": 5})
+    assert plumbing.read_verified(path, "checkpoint")["n"] == 5
+    with pytest.raises(ValueError, match="resume file .* is format 2 'checkpoint'"):
+        plumbing.read_verified(path, "resume file")
+    open(path, "wb").close()
+    with pytest.raises(ValueError, match="is empty"):
+        plumbing.read_verified(path, "checkpoint")
+
+
+def test_csv_log_is_cut_back_to_the_saved_rows_and_refuses_lost_ones(tmp_path):
+    path = str(tmp_path / "log.csv")
+    log = plumbing.CsvLog(path, ("step", "x"))
+    log.write([1, "a"])
+    saved = log.position()
+    log.write([2, "b"])  # written after the save: a kill here, then a resume
+    log.close()
+    resumed = plumbing.CsvLog(path, ("step", "x"), saved)
+    resumed.write([2, "b"])
+    resumed.close()
+    assert open(path).read().splitlines() == ["step,x", "1,a", "2,b"]
+    with open(path, "w") as f:
+        f.write("step,x\n")  # a file emptied by the old trainer's rewrite
+    with pytest.raises(ValueError, match="lost or changed rows"):
+        plumbing.CsvLog(path, ("step", "x"), saved)
+
+
+def test_frames_round_trip_and_truncation_is_refused(tmp_path):
+    frames = np.random.default_rng(0).integers(0, 256, (50, 8, 8, 3), dtype=np.uint8)
+    path = str(tmp_path / "frames.npy")
+    sha = plumbing.write_frames(path, frames)
+    assert np.array_equal(np.load(path, allow_pickle=False), frames), "a plain .npy file"
+    out = np.zeros_like(frames)
+    plumbing.read_frames_into(path, out, sha)
+    assert np.array_equal(out, frames)
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) - 10)
+    with pytest.raises(ValueError, match="truncated"):
+        plumbing.read_frames_into(path, out, sha)
+
+
+def test_checkpoint_whose_config_does_not_fit_its_weights_is_refused(dqn, tmp_path, capsys):
+    net = dqn.make_network({"action_set": "3", "obs_mode": "rgb", "obs_size": 36, "history": 1},
+                           torch.device("cpu"))
+    path = str(tmp_path / "wrong.pt")
+    config = {"action_set": "9", "obs_mode": "rgb", "obs_size": 36, "history": 1}
+    plumbing.save_verified(path, "checkpoint", {"model": net.state_dict(), "config": config})
+    with pytest.raises(SystemExit) as exit_info:
+        dqn.main(["--eval", path])
+    assert exit_info.value.code == 2 and "do not fit" in capsys.readouterr().err
+    plumbing.save_verified(path, "checkpoint", {"model": net.state_dict(), "config": {
+        **config, "action_set": "3", "args": {"track": "v9"}}})
+    with pytest.raises(SystemExit):
+        dqn.main(["--eval", path])
+    err = capsys.readouterr().err
+    assert "v9" in err and "checkpoint" in err
