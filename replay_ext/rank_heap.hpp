@@ -181,7 +181,8 @@ public:
 
     // bounds[j] = the rank holding the cut j/k of the mass (rule S(r-1) < cut <= S(r));
     // bounds[0] = 1, bounds[k] = N. Segment j draws ranks in [bounds[j], bounds[j+1]]: when a
-    // cut falls inside a rank, both neighbouring segments can draw it. Cached for the current N.
+    // cut falls inside a rank, both neighbouring segments can draw it. Cached for the current N,
+    // so the plain std::lower_bound per cut needs no fast path.
     const std::vector<int64_t>& segment_boundaries() {
         if (heap_.empty()) throw std::invalid_argument("an empty heap has no segments");
         if (boundaries_size_ != size()) {
