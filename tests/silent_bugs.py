@@ -1,4 +1,4 @@
-"""The original project's silent bugs (spec B16), switched back on for the lab of tutorial.md
+"""The original project's silent bugs (original_game.md B16), switched back on for the lab of tutorial.md
 section 14. Each entry of BUGS patches a loaded trainer module in place; the same entries serve
 `pytest --bug NAME` (tests/conftest.py: which tests catch it) and tools/silent_bug_lab.py (a
 training run with the bug: how learning changes).
@@ -10,7 +10,7 @@ import dataclasses
 
 
 def double_dqn_on_s(module):
-    """Spec B7: the Double-DQN target takes the online argmax on s instead of s'. `learn` runs
+    """original_game.md B7: the Double-DQN target takes the online argmax on s instead of s'. `learn` runs
     with the trainer's own --double-bug path (buggy_double_dqn_target) in place of eq. (4)."""
     learn = module.learn
 
@@ -23,12 +23,12 @@ def double_dqn_on_s(module):
 
 
 def paper_loss(module):
-    """Spec B7: the "Huber" loss is the paper's min(|x|, x^2), which has no factor 1/2."""
+    """original_game.md B7: the "Huber" loss is the paper's min(|x|, x^2), which has no factor 1/2."""
     module.huber_loss = module.paper_loss
 
 
 def unclamped_epsilon(module):
-    """Spec B16.3: epsilon falls linearly forever (negative after the schedule is over twice)."""
+    """original_game.md B16.3: epsilon falls linearly forever (negative after the schedule is over twice)."""
     def linear_epsilon(step, start, end, decay_steps):
         return start + (end - start) * step / decay_steps
 
@@ -36,7 +36,7 @@ def unclamped_epsilon(module):
 
 
 def raw_pixels(module):
-    """Spec B16.5: the network is fed the raw 0-255 pixel values (no division by 255)."""
+    """original_game.md B16.5: the network is fed the raw 0-255 pixel values (no division by 255)."""
     def forward(self, states):
         return self.head(self.features(states.permute(0, 3, 1, 2).float()))
 

@@ -31,7 +31,7 @@ ONLINE, TARGET = ([1.0, -1.0, 0.0], [0.0, 1.0, 0.4]), ([1.0, 2.0, 3.0], [0.0, 0.
 # transition 1: white -a=0-> black, r -1, terminated: y = -1, Q(s, a) = 1 -> delta -2 always
 EXPECTED = {"double": [1.0, -2.0], "double_bug": [1.9, -2.0], "dqn": [2.8, -2.0]}
 WHAT = {"double": "eq. (4): the ONLINE net picks the action on s', the target net evaluates it",
-        "double_bug": "the original's bug (spec B7): the online argmax on s",
+        "double_bug": "the original's bug (original_game.md B7): the online argmax on s",
         "dqn": "eq. (3): max over the target net on s'"}
 
 

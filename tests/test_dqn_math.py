@@ -142,7 +142,7 @@ def test_network_shapes_and_parameter_count(dqn, obs_mode, history, channels):
     assert net(states).shape == (2, 3), "one Q-value per action for every state"
     n_params = sum(p.numel() for p in net.parameters())
     assert n_params == 1_683_619 - 6_176 + (32 * channels * 64 + 32), (
-        "Figure 1: conv 8x8/4 x32, 4x4/2 x64, 3x3/1 x64, fc 512, 3 outputs (spec B6: 1,683,619 "
+        "Figure 1: conv 8x8/4 x32, 4x4/2 x64, 3x3/1 x64, fc 512, 3 outputs (original_game.md B6: 1,683,619 "
         "parameters with 3 input channels)")
 
 

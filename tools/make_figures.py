@@ -56,7 +56,7 @@ def heap_segments(path, n=64, k=8, alpha=0.7):
     rng = np.random.default_rng(0)
     for i in range(n):
         heap.add(i)
-    heap.update(np.arange(n), rng.exponential(1.0, n))
+    heap.update_priorities(np.arange(n), rng.exponential(1.0, n))
     boundaries = heap.segment_boundaries()
     ranks = np.arange(1, n + 1)
     probability = ranks ** -alpha / np.sum(ranks ** -alpha)
