@@ -49,6 +49,9 @@ class Args:
     resume: str = arg("", "continue the stopped run in this folder (runs/<name>) exactly")
     preset: str = arg("", "paper: set every value the paper states; later flags override it",
                       ["", "paper"])
+    bug: str = arg("", "the bug lab: switch on one of the original project's silent bugs, or a "
+                   "mystery one", ["", "mystery", *plumbing.SILENT_BUGS])
+    mystery_seed: int = arg(0, "which bug --bug mystery switches on", minimum=0)
     total_steps: int = arg(150_000, "agent steps to train for (one step = 4 frames)", above=0)
     seed: int = arg(1, "seed of the agent, the network and the env (same seed: same run)",
                     minimum=0)
@@ -197,6 +200,7 @@ class UniformReplay:
         Column 0 is s' 's newest frame, column 1 is s 's newest frame. The walk may step below
         the oldest stored frame; _valid rejects those transitions.
         """
+        # Exercise 2: stacking frames at episode starts
         numbers = [k, k - 1]
         for _ in range(self.history - 1):
             newest = numbers[-1]
@@ -266,6 +270,7 @@ def q_learning_target(rewards, terminated, gamma, next_q_target):
     next_q_target: (B, A) target-network values Q^(s', .). Eq. (1) is the same with the online
     net in place of the target net Q^.
     """
+    # Exercise 1 (eq. 3): the DQN target
     return rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values
 
 
@@ -276,6 +281,7 @@ def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
     (next_q_target); separating selection from evaluation reduces the overestimation of max.
     Ties in the argmax go to the lowest action index (torch.argmax).
     """
+    # Exercise 3 (eq. 4): the Double DQN target
     best_next_action = next_q_online.argmax(dim=1, keepdim=True)
     next_value = next_q_target.gather(1, best_next_action).squeeze(1)
     return rewards + gamma * (1.0 - terminated) * next_value
@@ -294,6 +300,7 @@ def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_targe
 
 def td_errors(targets, q_taken):
     """TD error of eq. (6): delta_j = y_j - Q(phi_j, a_j; theta), per sample (B,)."""
+    # Exercise 4 (eq. 6): the TD error
     return targets - q_taken
 
 
@@ -303,6 +310,7 @@ def huber_loss(delta, weights=None):
     Its gradient is x inside and sign(x) outside: continuous, bounded by 1. `weights` (B,) are
     the importance-sampling weights of prioritized replay (None: all 1).
     """
+    # Exercise 5: the Huber loss
     per_sample = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=1.0)
     return (per_sample if weights is None else per_sample * weights).mean()
 
@@ -314,6 +322,7 @@ def paper_loss(delta, weights=None):
     and |x| beyond, so its gradient 2x reaches 2 just below |x| = 1 and jumps down to 1 above it
     (original_game.md B7). Kept for comparison; `weights` as in huber_loss.
     """
+    # Exercise 6 (eq. 5): the paper's loss
     per_sample = torch.minimum(delta.abs(), delta * delta)
     return (per_sample if weights is None else per_sample * weights).mean()
 
@@ -324,6 +333,7 @@ def linear_epsilon(step, start, end, decay_steps):
     The original agent forgot to clamp it (original_game.md B16.3): epsilon went below 0.1, and
     below 0 after ~555k steps.
     """
+    # Exercise 9: the epsilon schedule
     return end + (start - end) * max(0.0, 1.0 - step / decay_steps)
 
 
@@ -340,12 +350,14 @@ def importance_weights(ranks, alpha, beta):
     ranks = np.asarray(ranks, dtype=np.float64)
     if ranks.size == 0 or ranks.min() < 1:
         raise ValueError(f"ranks must be a non-empty array of 1-based ranks, got {ranks}")
+    # Exercise 7: importance-sampling weights
     return ((ranks / ranks.max()) ** (alpha * beta)).astype(np.float32)
 
 
 def linear_beta(step, beta0, total_steps):
     """Prioritized replay's importance exponent: linear from beta0 at step 0 to 1 at total_steps,
     so the weights fully correct the sampling bias by the end, when the values matter most."""
+    # Exercise 8: the beta schedule
     return min(1.0, beta0 + (1.0 - beta0) * step / total_steps)
 
 
@@ -401,6 +413,7 @@ class LearnStats(NamedTuple):
 def learn(q_net, target_net, optimizer, batch, args, device):
     """One gradient step on a minibatch: targets (3)/(4), TD errors (6), the loss (5) or Huber,
     then the optimizer's step (Adam by default, the paper's RMSProp with --optimizer rmsprop)."""
+    # Exercise 10: the learning step
     states, actions, rewards, next_states, terminated = (torch.from_numpy(x).to(device)
                                                          for x in batch[:5])
 
@@ -616,7 +629,7 @@ def main(argv=None):
     """Parse and check the command line (bad input: one line and exit code 2), then train or
     evaluate; returns the run's or the evaluation's summary."""
     args, weights = plumbing.parse_settings(Args, make_network, argv)
-    with plumbing.OneLineErrors():
+    with plumbing.OneLineErrors(), plumbing.silent_bug(sys.modules[__name__], args):
         return evaluate(args, weights) if args.eval else train(args)
 
 

@@ -33,8 +33,8 @@ import torch
 
 # Settings a checkpoint's network depends on; evaluation and --resume must agree with them.
 NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history")
-# The world a run trained in: --eval drives there too unless the command line says otherwise.
-WORLD_KEYS = ("track", "track_seed", "traffic", "sprites", "x_bound")
+# The world a run trained in (and the silent bug it had): --eval uses them too unless given.
+WORLD_KEYS = ("track", "track_seed", "traffic", "sprites", "x_bound", "bug", "mystery_seed")
 # Settings that may change when a run is resumed.
 RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_every", "tensorboard")
 FORMAT_VERSION = 2  # of the weights and resume files; version 1 (pickle) is refused
@@ -333,6 +333,88 @@ def read_json(path):
 def first_line(error):
     lines = str(error).strip().splitlines()
     return lines[0] if lines else type(error).__name__
+
+
+# ---------------------------------------------------------------------------------------------
+# The silent-bug lab (tutorial.md section 14): the original project's bugs, switched back on by
+# patching the trainer module for the length of a run. `--bug NAME` names one (for teachers and
+# `pytest --bug NAME`); `--bug mystery` picks one from --mystery-seed without naming it, and the
+# run's config.json records only "mystery" and the seed (exercises/mystery_lab.md).
+# ---------------------------------------------------------------------------------------------
+
+
+def double_dqn_on_s(trainer):
+    """original_game.md B7: the Double DQN target takes the online argmax on s instead of s'.
+    `learn` takes the trainer's own --double-bug path (buggy_double_dqn_target)."""
+    learn = trainer.learn
+
+    def learn_with_target_on_s(q_net, target_net, optimizer, batch, args, device):
+        if args.double:  # only where eq. (4) was asked for; plain DQN stays plain
+            args = dataclasses.replace(args, double=False, double_bug=True)
+        return learn(q_net, target_net, optimizer, batch, args, device)
+
+    return {"learn": learn_with_target_on_s}
+
+
+def paper_loss_as_huber(trainer):
+    """original_game.md B7: the "Huber" loss is the paper's min(|x|, x^2), with no 1/2."""
+    return {"huber_loss": trainer.paper_loss}
+
+
+def unclamped_epsilon(trainer):
+    """original_game.md B16.3: epsilon falls linearly forever (below 0 after 1.1 schedules)."""
+    def linear_epsilon(step, start, end, decay_steps):
+        return start + (end - start) * step / decay_steps
+
+    return {"linear_epsilon": linear_epsilon}
+
+
+def raw_pixels(trainer):
+    """original_game.md B16.5: the network is fed raw 0-255 pixels (no division by 255)."""
+    def forward(self, states):
+        return self.head(self.features(states.permute(0, 3, 1, 2).float()))
+
+    return {"QNetwork.forward": forward}
+
+
+SILENT_BUGS = {"double-dqn-on-s": double_dqn_on_s, "paper-loss": paper_loss_as_huber,
+               "unclamped-epsilon": unclamped_epsilon, "raw-pixels": raw_pixels}
+
+
+def mystery_bug(mystery_seed):
+    """The bug --bug mystery switches on for this seed (a hash, so neighbours differ)."""
+    names = sorted(SILENT_BUGS)
+    digest = hashlib.sha256(f"dqn-racer mystery {mystery_seed}".encode()).digest()
+    return names[digest[0] % len(names)]
+
+
+class silent_bug:
+    """Patch the trainer module with args.bug (a name or "mystery") while the block runs; the
+    module is put back as it was afterwards."""
+
+    def __init__(self, trainer, args):
+        self.trainer, self.saved = trainer, []
+        self.name = mystery_bug(args.mystery_seed) if args.bug == "mystery" else args.bug
+        self.announce = args.bug == "mystery" and not args.eval
+
+    def __enter__(self):
+        if not self.name:
+            return self
+        for dotted, value in SILENT_BUGS[self.name](self.trainer).items():
+            owner, attribute = self.trainer, dotted
+            if "." in dotted:
+                owner_name, attribute = dotted.split(".")
+                owner = getattr(self.trainer, owner_name)
+            self.saved.append((owner, attribute, getattr(owner, attribute)))
+            setattr(owner, attribute, value)
+        if self.announce:
+            print("silent-bug lab: one of the original project's bugs is switched on; find out "
+                  "which from the run's curves (exercises/mystery_lab.md)")
+        return self
+
+    def __exit__(self, *exc):
+        for owner, attribute, value in reversed(self.saved):
+            setattr(owner, attribute, value)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,8 +18,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 TUTORIAL = (ROOT / "tutorial.md").read_text()
 README = (ROOT / "README.md").read_text()
 PYTHON_SOURCES = [ROOT / "dqn_racer.py", ROOT / "trainer_plumbing.py", *sorted((ROOT / "sim").glob("*.py")),
-                  *sorted((ROOT / "replay_ext").glob("*.py")), ROOT / "tests" / "silent_bugs.py",
-                  ROOT / "tools" / "silent_bug_lab.py"]
+                  *sorted((ROOT / "replay_ext").glob("*.py")), ROOT / "tools" / "make_starter.py",
+                  ROOT / "tests" / "exercise_checks.py"]
 CPP_SOURCES = sorted((ROOT / "replay_ext").glob("*.hpp")) + sorted(
     (ROOT / "replay_ext").glob("*.cpp"))
 SPANS = re.findall(r"`([^`\n]+)`", TUTORIAL)
@@ -123,8 +123,9 @@ def cited_source_paths():
 def test_cited_source_files_exist():
     paths = cited_source_paths()
     assert "tests/test_dqn_math.py" in paths
+    # my_*.py: the student's own copy, made by the tutorial's `cp` command
     missing = [p for p in paths if "*" not in p and not (ROOT / p).exists()
-               and not (ROOT / "tests" / p).exists()]
+               and not (ROOT / "tests" / p).exists() and not p.rsplit("/")[-1].startswith("my_")]
     assert not missing, f"tutorial.md names files that do not exist: {missing}"
 
 

@@ -1,0 +1,111 @@
+"""Shared fixtures. `pytest --impl exercises/my_copy.py` grades a student's copy of the trainer.
+
+Every test that exercises the trainer asks for the `dqn` fixture instead of importing
+`dqn_racer` directly, so the same tests grade a copy. With --impl, only those tests run (the
+simulator's and the heap's do not depend on the copy), and a test that reaches an exercise not
+written yet fails with one line, "Exercise N not done yet: ...", instead of a traceback.
+`pytest --bug NAME` switches one of the original project's silent bugs back on in the module
+under test (trainer_plumbing.SILENT_BUGS) to see which tests catch it.
+"""
+import argparse
+import importlib.util
+import pathlib
+import re
+import sys
+
+import pytest
+
+import trainer_plumbing as plumbing
+
+sys.path[:0] = [str(pathlib.Path(__file__).resolve().parent / "tools"),
+                str(pathlib.Path(__file__).resolve().parent / "tests")]
+from make_starter import exercises  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent
+NOT_DONE = re.compile(r"^Exercise (\d+)(.*)$", re.S)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--impl", default=None, metavar="PATH",
+                     help="grade this copy of dqn_racer.py instead of the project's own")
+    parser.addoption("--bug", default=None, metavar="NAME",
+                     help=f"switch on one of the original project's silent bugs in the trainer "
+                          f"under test: {', '.join(plumbing.SILENT_BUGS)}")
+
+
+def pytest_configure(config):
+    bug = config.getoption("--bug")
+    if bug is not None and bug not in plumbing.SILENT_BUGS:
+        raise pytest.UsageError(f"--bug: unknown bug {bug!r}; choose one of "
+                                f"{', '.join(plumbing.SILENT_BUGS)}")
+
+
+def pytest_collection_modifyitems(config, items):
+    """With --impl: only the tests of the trainer, the exercises first, in their order."""
+    if config.getoption("--impl") is None:
+        return
+    def grades_the_copy(item):
+        file = item.nodeid.split("::")[0].rsplit("/", 1)[-1]
+        return "dqn" in getattr(item, "fixturenames", ()) and re.match(r"test_(dqn_|exercises)",
+                                                                         file)
+
+    graded = [item for item in items if grades_the_copy(item)]
+    config.hook.pytest_deselected(items=[item for item in items if not grades_the_copy(item)])
+    items[:] = sorted(graded, key=lambda item: "test_exercises.py" not in item.nodeid)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """An unwritten exercise (its NotImplementedError) is one line naming it, not a traceback."""
+    outcome = yield
+    report = outcome.get_result()
+    if call.excinfo is not None and call.excinfo.errisinstance(NotImplementedError):
+        match = NOT_DONE.match(str(call.excinfo.value))
+        if match:
+            report.longrepr = f"Exercise {match[1]} not done yet{match[2]}"
+
+
+def load_trainer(path, name="dqn_racer_under_test"):
+    """Import the trainer script at `path` as a module (it is a script, not a package)."""
+    path = pathlib.Path(path).resolve()
+    if not path.is_file():
+        raise pytest.UsageError(f"--impl: no such file: {path}")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def dqn(request):
+    """The trainer module under test: dqn_racer.py, or the file given with --impl; with --bug
+    NAME, patched to carry that bug for the whole session."""
+    module = load_trainer(request.config.getoption("--impl") or ROOT / "dqn_racer.py")
+    bug = request.config.getoption("--bug")
+    if bug is not None:
+        plumbing.silent_bug(module, argparse.Namespace(bug=bug, mystery_seed=0, eval="")
+                            ).__enter__()
+    return module
+
+
+@pytest.fixture(scope="session")
+def reference():
+    """The project's own dqn_racer.py: the solutions, for exercises that build on others."""
+    return load_trainer(ROOT / "dqn_racer.py", "dqn_racer_reference")
+
+
+@pytest.fixture
+def graded(dqn, reference, monkeypatch):
+    """graded(n): the module under test with every exercise but n taken from the solutions, so
+    that an unfinished exercise never fails the tests of another."""
+    def only(number):
+        for exercise in exercises((ROOT / "dqn_racer.py").read_text()):
+            if exercise.number != number:
+                owner, _, attribute = exercise.name.rpartition(".")
+                target = getattr(dqn, owner) if owner else dqn
+                source = getattr(reference, owner) if owner else reference
+                monkeypatch.setattr(target, attribute, source.__dict__[attribute])
+        return dqn
+
+    return only

@@ -1,0 +1,76 @@
+"""The silent-bug lab: `--bug NAME` and `--bug mystery` switch one of the original project's
+bugs on for a run, the run's config records it without naming a mystery one, --resume keeps
+it, and the trainer module is itself again afterwards."""
+import csv
+import json
+import pathlib
+import re
+
+import pytest
+
+import trainer_plumbing as plumbing
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHORT = ["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts",
+         "100", "--eps-decay-steps", "100", "--target-period", "10", "--max-episode-steps", "60",
+         "--eval-every", "1000", "--episodes", "1", "--eval-laps", "1", "--threads", "1"]
+
+
+def epsilons(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return [float(row["epsilon"]) for row in csv.DictReader(f)]
+
+
+def rows(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return [{k: v for k, v in row.items() if k != "steps_per_second"}
+                for row in csv.DictReader(f)]
+
+
+def test_the_answer_key_is_the_trainers_choice():
+    key = (ROOT / "exercises" / "mystery_lab_answers.md").read_text()
+    table = dict(re.findall(r"^\| (\d+) \| `([\w-]+)` \|", key, re.M))
+    assert len(table) >= 20
+    assert all(plumbing.mystery_bug(int(seed)) == bug for seed, bug in table.items())
+    assert set(table.values()) == set(plumbing.SILENT_BUGS), "every bug is some seed's mystery"
+
+
+def test_a_mystery_run_records_only_mystery_and_behaves_as_its_bug(dqn, tmp_path, capsys):
+    seed = next(s for s in range(100) if plumbing.mystery_bug(s) == "unclamped-epsilon")
+    dqn.main([*SHORT, "--total-steps", "300", "--bug", "mystery", "--mystery-seed", str(seed),
+              "--runs-dir", str(tmp_path), "--run-name", "mystery"])
+    out = capsys.readouterr().out
+    assert "silent-bug lab" in out and "epsilon" not in out.split("silent-bug lab")[1][:200]
+    config = json.loads((tmp_path / "mystery" / "config.json").read_text())
+    assert config["bug"] == "mystery" and config["mystery_seed"] == seed
+    assert "unclamped" not in (tmp_path / "mystery" / "config.json").read_text()
+    assert min(epsilons(tmp_path / "mystery")) < 0, "this mystery is the unclamped epsilon"
+    dqn.main([*SHORT, "--total-steps", "300", "--bug", "unclamped-epsilon",
+              "--runs-dir", str(tmp_path), "--run-name", "named"])
+    assert rows(tmp_path / "mystery") == rows(tmp_path / "named")
+    assert dqn.linear_epsilon(10**6, 1.0, 0.1, 100) == pytest.approx(0.1), (
+        "after the run the trainer's own functions are back")
+
+
+def test_resume_keeps_the_mystery_bug(dqn, tmp_path):
+    seed = next(s for s in range(100) if plumbing.mystery_bug(s) == "unclamped-epsilon")
+    flags = [*SHORT, "--bug", "mystery", "--mystery-seed", str(seed), "--runs-dir", str(tmp_path)]
+    dqn.main([*flags, "--total-steps", "300", "--run-name", "whole"])
+    dqn.main([*flags, "--total-steps", "150", "--checkpoint-every", "150", "--run-name", "split"])
+    dqn.main(["--resume", str(tmp_path / "split"), "--total-steps", "300"])
+    assert rows(tmp_path / "split") == rows(tmp_path / "whole")
+    assert min(epsilons(tmp_path / "split")) < 0
+
+
+@pytest.mark.parametrize("bug", sorted(plumbing.SILENT_BUGS))
+def test_each_named_bug_patches_and_restores_the_trainer(dqn, bug):
+    import argparse
+
+    originals = {name: getattr(dqn, name) for name in ("learn", "huber_loss", "linear_epsilon")}
+    forward = dqn.QNetwork.forward
+    with plumbing.silent_bug(dqn, argparse.Namespace(bug=bug, mystery_seed=0, eval="")):
+        changed = [name for name, f in originals.items() if getattr(dqn, name) is not f]
+        changed += ["forward"] if dqn.QNetwork.forward is not forward else []
+        assert len(changed) == 1, f"--bug {bug} must patch exactly one thing, patched {changed}"
+    assert all(getattr(dqn, name) is f for name, f in originals.items())
+    assert dqn.QNetwork.forward is forward
