@@ -901,9 +901,12 @@ class RunFolder:
         self.bar.set_postfix(eps=f"{epsilon:.3f}", reward=f"{row['rolling_reward']:.3f}",
                              episode=state.episode, refresh=False)
 
-    def log_evaluation(self, state, total):
-        """evaluations.csv's row of a greedy evaluation; best.pt keeps the weights that drove
-        furthest. Training rewards cannot tell: they come with exploration and random starts."""
+    def log_evaluation(self, state, evaluate):
+        """evaluations.csv's row of a greedy evaluation (evaluate() -> its totals); best.pt keeps
+        the weights that drove furthest (training rewards cannot tell: they come with
+        exploration and random starts). With TensorBoard, the scalars and, for a new best, its
+        first episode as images (best_drive.gif in the run folder)."""
+        total = evaluate()
         self.evaluations.write([state.step] + [total[name] for name in EVALUATIONS[1:]])
         if self.writer is not None:
             for name in EVALUATIONS[1:]:
@@ -911,6 +914,18 @@ class RunFolder:
         if total["mean_turns_completed"] > state.best_score:
             state.best_score = total["mean_turns_completed"]
             save_weights(os.path.join(self.dir, "best.pt"), state.q_net, self.args, state.step)
+            if self.writer is not None:
+                self.write_best_drive(evaluate, state.step)
+
+    def write_best_drive(self, evaluate, step):
+        from PIL import Image, ImageSequence
+
+        path = os.path.join(self.dir, "best_drive.gif")
+        evaluate(gif=path)
+        with Image.open(path) as gif:
+            frames = [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
+        shown = frames[::max(1, len(frames) // 16)][:16]  # 16 frames spread over the episode
+        self.writer.add_images("eval/best_drive", np.stack(shown), step, dataformats="NHWC")
 
     def save_checkpoint(self, state):
         for name in (f"step_{state.step}.pt", "last.pt"):
