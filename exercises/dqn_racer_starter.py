@@ -548,7 +548,8 @@ def train(args):
                 state.episode += 1
                 state.start_episode()
             if learning and state.step % args.eval_every == 0:
-                run.log_evaluation(state, greedy_evaluation(state.q_net, args, device))
+                run.log_evaluation(state, lambda gif="": greedy_evaluation(state.q_net, args,
+                                                                           device, gif))
             if state.step % args.checkpoint_every == 0:
                 run.save_checkpoint(state)
             run.progress(state)
@@ -565,10 +566,12 @@ def greedy_policy(q_net, device):
     return policy
 
 
-def greedy_evaluation(q_net, args, device):
-    """During training: drive_episodes with the online net on seeds args.eval_seed...; the totals.
-    It uses its own env and seeds and draws from no global RNG, so the run goes on unchanged."""
-    eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif="")
+def greedy_evaluation(q_net, args, device, gif=""):
+    """During training: drive_episodes with the online net on seeds args.eval_seed...; the totals
+    (with gif: only the first episode, drawn into that file). It uses its own env and seeds and
+    draws from no global RNG, so the run goes on unchanged."""
+    eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif=gif,
+                                    episodes=1 if gif else args.episodes)
     return drive_episodes(eval_args, greedy_policy(q_net, device), "training", quiet=True)["total"]
 
 
