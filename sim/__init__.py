@@ -9,12 +9,16 @@ Both take RacerEnv's keyword arguments (see sim.env.RacerEnv), e.g.
     gymnasium.make("Racer-v0", obs_mode="gray", max_laps=1)
 
 Modules:
-    sim.track    constants, the segment builder, the layouts and sprite placement (spec A2, A6, A7)
-    sim.physics  PlayerState, Traffic and one physics update in the game's order (spec A5)
+    sim.track    constants, the segment builder, the layouts and sprite placement
+                 (original_game.md A2, A6, A7)
+    sim.physics  PlayerState, Traffic and one physics update in the game's order
+                 (original_game.md A5)
     sim.rewards  the per-frame reward functions R1 and R2 (paper eqs. 7-9) and the code's others
-    sim.render   the numpy renderer (spec A8)
+    sim.render   the numpy renderer (original_game.md A8)
     sim.sprites  procedural sprite and background bitmaps
     sim.env      RacerEnv, the Gymnasium environment
+    sim.window   the pygame window of render_mode="human" (pygame only when it opens)
+    sim.play     `python -m sim.play`: drive it yourself with the arrow keys
 Each module lists its deliberate deviations from JavaScript Racer in its docstring.
 """
 import gymnasium

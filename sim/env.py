@@ -3,7 +3,7 @@
 Deviations from JavaScript Racer / the cs231n-project environment:
 - No browser: the frame is rendered straight at the observation size (never 480x360 shrunk),
   so it is not the browser's bilinear downscale, and there is no blank first frame and no
-  one-step frame lag (spec B2's likely capture bug).
+  one-step frame lag (the likely capture bug of original_game.md B2).
 - The terminal test also fires on roadside-sprite collisions (the fork's flag only covered cars;
   with the default x_bound 0.8 a sprite can only be hit beyond |x| > 1, after going off road).
 - Episodes can be truncated (max_steps, max_laps); the original ran until a crash.
@@ -23,17 +23,22 @@ from sim import physics
 from sim.physics import PlayerState, make_traffic
 from sim.render import Renderer, to_gray
 from sim.rewards import REWARDS, in_lane, lane
-from sim.track import MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH, TRACK_NAMES, make_track, random_track, with_sprites
+from sim.track import (MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH, STEP, TRACK_NAMES, make_track,
+                       random_track, with_sprites)
+from sim.window import Window, lap_caption
 
 SUB_FRAMES = 4           # rendered frames per agent step (the page's action repeat)
 PHYSICS_PER_FRAME = 3    # 0.05 s per frame at 60 Hz
-START_FRAMES = 5         # the first post of an episode covered 5 frames (spec B2)
+SECONDS_PER_STEP = SUB_FRAMES * PHYSICS_PER_FRAME * STEP  # 0.2 s of game time
+START_FRAMES = 5         # the first post of an episode covered 5 frames (original_game.md B2)
 START_KEYS = (False, False, True, False)  # keyFaster starts true
 OBS_MODES = ("rgb", "gray")
+KEY_NAMES = ("left", "right", "faster", "slower")
 
 
 def _action_table(keep):
-    """Key combinations in spec B10's order: nest left, right, faster, slower, True first."""
+    """Key combinations in the order of original_game.md B10: nest left, right, faster, slower,
+    True first."""
     table = []
     for left in (True, False):
         for right in (True, False):
@@ -47,25 +52,26 @@ def _action_table(keep):
 
 ACTION_SETS = {
     "3": _action_table(lambda left, right, faster, slower: faster),
-    "5": _action_table(lambda left, right, faster, slower: not slower and (faster or left or right)),
+    "5": _action_table(lambda left, right, faster, slower: not slower
+                       and (faster or left or right)),
     "6": _action_table(lambda left, right, faster, slower: not slower),
     "9": _action_table(lambda left, right, faster, slower: True),
 }
+PLAY_ACTION_SET = "9"  # the only set with every arrow-key combination, the brake and "noop"
 
 
 def action_name(keys):
-    words = [name for name, held in zip(("left", "right", "faster", "slower"), keys) if held]
+    words = [name for name, held in zip(KEY_NAMES, keys) if held]
     return "+".join(words) or "noop"
 
 
-def _check_positive_int(name, value, allow_none=False, allow_zero=False):
+def _check_int(name, value, minimum, allow_none=False):
+    """A ValueError naming `name` unless `value` is an integer >= minimum (or None if allowed)."""
     if value is None and allow_none:
         return
-    if (not isinstance(value, (int, np.integer)) or isinstance(value, bool)
-            or value < 0 or (value == 0 and not allow_zero)):
-        kind = "a non-negative" if allow_zero else "a positive"
-        raise ValueError(f"{name} must be {kind} integer{' or None' if allow_none else ''}, "
-                         f"got {value!r}")
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}"
+                         f"{' or None' if allow_none else ''}, got {value!r}")
 
 
 def _check_start_position(value):
@@ -91,6 +97,9 @@ class RacerEnv(gym.Env):
     2 faster. "9": 0 left+faster, 1 left+slower, 2 left, 3 right+faster, 4 right+slower,
     5 right, 6 faster, 7 slower, 8 noop ("6" and "5" are the code's other sets).
     `action_names` and `action_keys` ((left, right, faster, slower) tuples) describe them.
+    `get_keys_to_action()` maps arrow keys to these actions (left/right steer, up is faster,
+    down is slower); playing by keyboard needs action_set "9", the only set where every
+    combination of arrows, and no key at all, is an action.
 
     ## Observation Space
     Box(0, 255, (obs_height, obs_width, 3), uint8) RGB, or (obs_height, obs_width, 1) luminance
@@ -99,8 +108,9 @@ class RacerEnv(gym.Env):
 
     ## Rewards
     The mean (reward_reduce="mean", the paper) or sum over the step's frames of a per-frame
-    reward from sim.rewards: "R2" (default; paper eq. 9: -1 collision, -0.8 off road, -1
-    stopped, else S in lane, 0.8 S out of lane), "R1" (eq. 8), "rishi-1", "position", or any
+    reward from sim.rewards.REWARDS: "R2" (default; paper eq. 9: -1 collision, -0.8 off road,
+    -1 stopped, else S in lane, 0.8 S out of lane), "R1" (eq. 8), "saturating-speed",
+    "position" (the old names "raphie", "rishi", "rishi-1" are aliases), or any
     reward_fn(telemetry) -> float. On a terminal step the reward is the terminal frame's alone.
 
     ## Starting State
@@ -108,26 +118,75 @@ class RacerEnv(gym.Env):
     first post), then random_start_steps uniformly random actions from np_random.
     start_position="random" instead starts at the beginning of a segment drawn uniformly from
     np_random (also at speed 0; for training on every part of the lap, "exploring starts"),
-    and a number in [0, 1) starts at that fraction of the lap. turns_completed counts the curve
-    sections passed since the start; lap counts crossings of the start line. With sprites and
-    traffic, roadside sprites and cars are re-drawn from np_random at every reset.
+    and a number in [0, 1) starts at that fraction of the lap. With sprites and traffic,
+    roadside sprites and cars are re-drawn from np_random at every reset.
 
     ## Episode End
     Terminated after the frame on which the car hits a car or a roadside sprite or |x| > x_bound
     (the remaining frames of the step are not played). Truncated after max_steps agent steps or
     max_laps completed laps (both off by default). Standing still is penalised, not terminal.
 
+    ## Information
+    `info` (from reset and every step) holds the state after the step's last played frame. Every
+    key has one type in every step (vector envs stack them):
+    - speed (float, world units/s): 0 to max_speed; a segment is 200 units long.
+    - max_speed (float, world units/s): 12000, one segment per physics update; S = speed /
+      max_speed is the paper's eq. 7.
+    - x (float, road half-widths): lateral position, 0 the centre line, +-1 the road edges,
+      clamped to +-3.
+    - collision (str): "car" or "sprite" when the last frame hit one (the step is then
+      terminal), "" otherwise.
+    - off_road (bool): |x| > x_bound (terminal).
+    - in_lane (bool): inside R2's lane bands, |x| <= 0.2 or 0.5 <= |x| <= 0.8.
+    - lane (int): 0 left, 1 centre, 2 right, -1 when off_road.
+    - progress (float, fraction of the lap): the camera's position along the lap, in [0, 1).
+    - segment (int): the player's segment, 0 to n_segments - 1.
+    - lap (int): start-line crossings after the first, i.e. laps completed.
+    - lap_time (float, s of game time): time on the current lap, as the HUD shows it (the game
+      starts the clock once the car is past the start line).
+    - last_lap_time (float, s of game time): the last completed lap, 0.0 before the first.
+      Only from start_position 0 (and random_start_steps 0) is the first lap a whole lap.
+    - turns_completed (int): curve sections passed since the start of the episode.
+    - distance (float, world units): driven this episode; distance / env.unwrapped.track.length
+      is the number of laps driven.
+
     ## Arguments
-    track ("v2", "v4", "straight", "easy", "random"), track_seed (layout of "random"; None = 0),
-    traffic (number of cars), sprites (v4 roadside sprites), obs_mode ("rgb"/"gray"),
-    obs_width, obs_height, action_set, reward, reward_fn, reward_reduce ("mean"/"sum"),
-    x_bound (terminal |x|, road edge = 1), max_steps, max_laps, random_start_steps,
-    start_position (0.0 = the start line, a fraction of the lap, or "random"; also a reset
-    option, like random_start_steps), render_mode (None or "rgb_array": render() gives the
-    render_height x render_width human view with HUD).
+    - track: "v2" (default, curves only), "v4" (hills and bumps), "straight", "easy" or
+      "random" (a seeded layout of the game's sections).
+    - track_seed: the layout of "random" (an integer >= 0; None means 0).
+    - traffic: number of cars (0 on Racer-v0, 200 on RacerTraffic-v0).
+    - sprites: v4's roadside sprites, re-drawn at every reset (True on RacerTraffic-v0).
+    - obs_mode: "rgb" (default) or "gray"; obs_width, obs_height: the observation size (84).
+    - action_set: "3" (default), "5", "6" or "9" (see Action Space).
+    - reward: a name in sim.rewards.REWARDS ("R2"); reward_fn: a callable replacing it;
+      reward_reduce: "mean" (default) or "sum" over the step's frames.
+    - x_bound: the terminal |x| (0.8; the road edge is 1).
+    - max_steps, max_laps: truncation limits (None: off).
+    - random_start_steps: random actions played by reset (0); start_position: 0.0 (the start
+      line), a fraction of the lap in [0, 1), or "random".
+    - render_mode: None, "rgb_array" (render() returns the render_height x render_width human
+      view with the HUD) or "human" (the same view in a pygame window, drawn by every reset and
+      step at metadata["render_fps"] steps per second; needs the `play` extra).
+    - render_width, render_height: the human view's size (480 x 360, the browser's canvas).
+
+    Example:
+        gymnasium.make("Racer-v0", track="v4", obs_mode="gray", max_laps=1)
+
+    metadata["render_fps"] is 5 agent steps per second: with 0.2 s of game time per step, the
+    game runs at its own speed (the browser's 60 frames per second).
+
+    ## Reset Options
+    `reset(seed=..., options={"start_position": ..., "random_start_steps": ...})` overrides the
+    constructor's values for that episode only.
+
+    ## Version History
+    - v0: the ids registered in sim/__init__.py. info["lane"] is -1 off the road and
+      info["collision"] is "" without a collision (both were None in earlier commits, which
+      vector envs could not stack); info["last_lap_time"] is new.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+    metadata = {"render_modes": ["human", "rgb_array"],
+                "render_fps": round(1 / SECONDS_PER_STEP)}
 
     def __init__(self, track="v2", track_seed=None, traffic=0, sprites=False,
                  obs_mode="rgb", obs_width=84, obs_height=84,
@@ -148,22 +207,25 @@ class RacerEnv(gym.Env):
         if reward_reduce not in ("mean", "sum"):
             raise ValueError(f"unknown reward_reduce {reward_reduce!r}; expected 'mean' or 'sum'")
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected None or 'rgb_array'")
+            raise ValueError(f"unknown render_mode {render_mode!r}; expected None or one of "
+                             f"{self.metadata['render_modes']}")
         if not isinstance(x_bound, (int, float)) or isinstance(x_bound, bool) or not x_bound > 0:
             raise ValueError(f"x_bound must be a positive number, got {x_bound!r}")
         for name, value in (("obs_width", obs_width), ("obs_height", obs_height),
                             ("render_width", render_width), ("render_height", render_height)):
-            _check_positive_int(name, value)
-        _check_positive_int("traffic", traffic, allow_zero=True)
-        _check_positive_int("track_seed", track_seed, allow_none=True, allow_zero=True)
-        _check_positive_int("max_steps", max_steps, allow_none=True)
-        _check_positive_int("max_laps", max_laps, allow_none=True)
-        _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
+            _check_int(name, value, minimum=1)
+        _check_int("traffic", traffic, minimum=0)
+        _check_int("track_seed", track_seed, minimum=0, allow_none=True)
+        _check_int("max_steps", max_steps, minimum=1, allow_none=True)
+        _check_int("max_laps", max_laps, minimum=1, allow_none=True)
+        _check_int("random_start_steps", random_start_steps, minimum=0)
         _check_start_position(start_position)
 
-        self.road = (random_track(0 if track_seed is None else track_seed) if track == "random"
-                     else make_track(track))
-        self.track = self.road
+        # the road without sprites, built once; self.track is the road being driven (a copy of
+        # it with this episode's sprites when sprites=True)
+        self._layout = (random_track(0 if track_seed is None else track_seed)
+                        if track == "random" else make_track(track))
+        self.track = self._layout
         self.n_cars = int(traffic)
         self.sprites = bool(sprites)
         self.obs_mode = obs_mode
@@ -184,8 +246,9 @@ class RacerEnv(gym.Env):
         channels = 3 if obs_mode == "rgb" else 1
         self.observation_space = spaces.Box(0, 255, (self.obs_height, self.obs_width, channels),
                                             np.uint8)
-        self._section_ends = [first + count for first, count, _ in self.road.sections]
+        self._section_ends = [first + count for first, count, _ in self.track.sections]
         self._obs_renderer = self._human_renderer = None
+        self._window = None
         self.player = PlayerState()
         self.traffic = None
 
@@ -194,11 +257,11 @@ class RacerEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         random_start_steps = options.get("random_start_steps", self.random_start_steps)
-        _check_positive_int("random_start_steps", random_start_steps, allow_zero=True)
+        _check_int("random_start_steps", random_start_steps, minimum=0)
         start_position = options.get("start_position", self.start_position)
         _check_start_position(start_position)
         if self.sprites:
-            self.track = with_sprites(self.road, self.np_random)
+            self.track = with_sprites(self._layout, self.np_random)
             for renderer in (self._obs_renderer, self._human_renderer):
                 if renderer is not None:  # same road: keep its prepared arrays
                     renderer.set_sprites(self.track)
@@ -208,7 +271,10 @@ class RacerEnv(gym.Env):
         else:
             raise RuntimeError(f"random_start_steps={random_start_steps} ended the episode in "
                                f"100 fresh starts in a row")
-        return self._observation(), self._info(self._telemetry)
+        obs, info = self._observation(), self._info(self._telemetry)
+        if self.render_mode == "human":
+            self._show(info)
+        return obs, info
 
     def step(self, action):
         if not (type(action) is int and 0 <= action < self.action_space.n  # the usual case
@@ -219,17 +285,49 @@ class RacerEnv(gym.Env):
         truncated = not terminated and (
             (self.max_steps is not None and self.steps >= self.max_steps)
             or (self.max_laps is not None and self.player.lap >= self.max_laps))
+        if self.render_mode == "human":
+            self._show(info)
         return obs, reward, terminated, truncated, info
 
     def render(self):
+        """The human view (render_mode "rgb_array"); None otherwise ("human" draws its window
+        at every reset and step)."""
         if self.render_mode != "rgb_array":
             return None
+        return self._human_view()
+
+    def close(self):
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+    def get_keys_to_action(self):
+        """Arrow keys (pygame key codes) -> action, for gymnasium.utils.play: left/right steer,
+        up is faster, down is slower. Every key combination of the action set is mapped; with
+        action_set "9" no key at all is action 8 ("noop"), play's `noop` argument."""
+        from sim.window import import_pygame
+        pygame = import_pygame()
+        codes = (pygame.K_LEFT, pygame.K_RIGHT, pygame.K_UP, pygame.K_DOWN)  # KEY_NAMES' order
+        table = {}
+        for action, keys in enumerate(self.action_keys):
+            held = tuple(sorted(code for code, down in zip(codes, keys) if down))
+            if held:
+                table[held] = action
+        return table
+
+    # --- internals ---
+    def _human_view(self):
         if self._human_renderer is None:
             self._human_renderer = self._make_renderer(self.render_width, self.render_height,
                                                        human=True)
         return self._human_renderer.render(self.player, self.traffic)
 
-    # --- internals ---
+    def _show(self, info):
+        if self._window is None:
+            self._window = Window(self.render_width, self.render_height,
+                                  self.metadata["render_fps"])
+        self._window.show(self._human_view(), lap_caption(info))
+
     def _start_episode(self, random_start_steps, start_position):
         """Set up a fresh episode; False if the random start ended it."""
         if start_position == "random":
@@ -243,7 +341,7 @@ class RacerEnv(gym.Env):
         self._turns_before_start = self._turns_passed(self._player_segment())
         for _ in range(START_FRAMES):
             self._frame(START_KEYS)
-        self._telemetry = self._frame_telemetry(None)
+        self._telemetry = self._frame_telemetry("")
         for action in self.np_random.integers(0, self.action_space.n, random_start_steps):
             terminated = self._play(self.action_keys[int(action)], render=False)[2]
             if terminated:
@@ -251,14 +349,15 @@ class RacerEnv(gym.Env):
         return True
 
     def _frame(self, keys):
-        """Three physics updates; the first collision among them, if any."""
-        collision = None
+        """Three physics updates; the first collision among them ("car", "sprite"), else ""."""
+        collision = ""
         step, track, player, traffic = physics.step, self.track, self.player, self.traffic
         half_lap = track.length / 2
         for _ in range(PHYSICS_PER_FRAME):
             previous = player.position
             hit = step(track, player, traffic, keys)
-            collision = collision or hit
+            if hit and not collision:
+                collision = hit
             if player.position < previous - half_lap:  # crossed the start line
                 self._wraps += 1
             elif player.position > previous + half_lap:  # a collision put it back across
@@ -274,7 +373,7 @@ class RacerEnv(gym.Env):
             reward = float(self.reward_fn(telemetry))
             if telemetry["collision"] or telemetry["off_road"]:
                 terminated = True
-                rewards = [reward]  # the terminal frame's reward alone (spec B9)
+                rewards = [reward]  # the terminal frame's reward alone (original_game.md B9)
                 break
             rewards.append(reward)
         self._telemetry = telemetry
@@ -314,8 +413,9 @@ class RacerEnv(gym.Env):
         turns = self._turns_passed(segment) - self._turns_before_start
         self._turns = max(self._turns, turns)  # a collision can put the car back a little
         info = dict(telemetry)
-        info.update(lap=p.lap, lap_time=p.lap_time, segment=segment % self.track.n_segments,
-                    turns_completed=self._turns, distance=p.distance)
+        info.update(lap=p.lap, lap_time=p.lap_time, last_lap_time=p.last_lap_time,
+                    segment=segment % self.track.n_segments, turns_completed=self._turns,
+                    distance=p.distance)
         return info
 
     def _make_renderer(self, width, height, human):

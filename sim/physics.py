@@ -1,4 +1,4 @@
-"""One physics update of JavaScript Racer v4 (spec A5), for the player and the traffic.
+"""One physics update of JavaScript Racer v4 (original_game.md A5), for the player and the traffic.
 
 `step(track, player, traffic, keys, dt)` follows the game's `update(dt)` in its exact order:
 the player's segment is found before the move; the traffic moves (with its steering AI); the
@@ -34,13 +34,13 @@ import math
 
 import numpy as np
 
-from sim.track import (ACCEL, BREAKING, CARS, CENTRIFUGAL, DECEL, DRAW_DISTANCE, HILL_SPEED, KIND,
+from sim.track import (ACCEL, BRAKING, CARS, CENTRIFUGAL, DECEL, DRAW_DISTANCE, HILL_SPEED, KIND,
                        MAX_SPEED, OFF_ROAD_DECEL, OFF_ROAD_LIMIT, PLAYER_W, PLAYER_Z,
                        SEGMENT_LENGTH, SKY_SPEED, SPRITE_WIDTHS, STEP, TREE_SPEED, js_random_choice)
 
 AI_LOOKAHEAD = 20  # the car AI looks at segments 1..19 ahead
 AI_BEHIND = 20     # cars this many segments behind the player still steer (see Deviations)
-PLAYER_X_LIMIT = 3
+PLAYER_X_LIMIT = 3.0
 PLAN_STEPS = 48    # updates between rebuilds of the traffic plan (measured best of 24..72)
 
 
@@ -57,7 +57,7 @@ class PlayerState:
     bounce: float = 0.0       # vertical bounce in units of "resolution" pixels (set by the env)
     lap: int = 0              # laps completed
     lap_time: float = 0.0     # the game's currentLapTime (s)
-    last_lap_time: float | None = None
+    last_lap_time: float = 0.0  # the last completed lap (s), 0.0 before the first
     distance: float = 0.0     # world units driven (sum of speed * dt), for evaluation
 
 
@@ -195,7 +195,7 @@ class _TrafficPlan:
 
 
 def make_traffic(track, rng, n_cars):
-    """The game's resetCars (spec A7) drawn from a numpy Generator."""
+    """The game's resetCars (original_game.md A7) drawn from a numpy Generator."""
     u = rng.random((n_cars, 5))
     kind = js_random_choice(CARS, u[:, 3]).astype(np.int16)
     semi = kind == KIND["SEMI"]
@@ -233,12 +233,12 @@ def steer_direction(car_offset, obstacle_x):
 
 
 def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
-    """updateCars + updateCarOffset (spec A5.1) for one step; moves `traffic` (offsets in
-    place; z becomes the next row of the plan's table). The steering AI (in Python) runs for
-    the cars of the AI window (see Deviations) that a _TrafficPlan, rebuilt every PLAN_STEPS
-    updates, says can have a reason to steer; for all other cars it would return 0. Returns the
-    cars in the player's segment after the move as (z, offset, speed, width) tuples, in
-    creation order, for the collision test.
+    """updateCars + updateCarOffset (original_game.md A5.1) for one step; moves `traffic`
+    (offsets in place; z becomes the next row of the plan's table). The steering AI (in Python)
+    runs for the cars of the AI window (see Deviations) that a _TrafficPlan, rebuilt every
+    PLAN_STEPS updates, says can have a reason to steer; for all other cars it would return 0.
+    Returns the cars in the player's segment after the move as (z, offset, speed, width) tuples,
+    in creation order, for the collision test.
     """
     plan = traffic.plan
     if plan is None or plan.steps_left == 0 or plan.dt != dt:
@@ -290,8 +290,9 @@ def update_cars(track, traffic, player_segment, player_x, player_speed, dt):
 
 
 def step(track, player, traffic, keys, dt=STEP):
-    """Advance the game by one update of `dt` seconds (spec A5, in order); mutates `player` and
-    `traffic`. keys = (left, right, faster, slower) booleans. Returns None, "car" or "sprite"."""
+    """Advance the game by one update of `dt` seconds (original_game.md A5, in order); mutates
+    `player` and `traffic`. keys = (left, right, faster, slower) booleans. Returns None, "car"
+    or "sprite"."""
     left, right, faster, slower = keys
     length = track.length
     position, x, speed = player.position, player.x, player.speed
@@ -317,7 +318,7 @@ def step(track, player, traffic, keys, dt=STEP):
     if faster:
         speed += ACCEL * dt
     elif slower:
-        speed += BREAKING * dt
+        speed += BRAKING * dt
     else:
         speed += DECEL * dt
 

@@ -1,4 +1,4 @@
-"""The pseudo-3D renderer: spec A8 (javascript-racer v4 `render()`) vectorised with numpy.
+"""The pseudo-3D renderer: original_game.md A8 (javascript-racer v4 `render()`) in numpy.
 
 The game draws the road front to back, one canvas polygon per segment, then sprites back to front.
 Here one frame is a handful of array operations instead:
@@ -35,7 +35,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from sim import sprites
 from sim.track import (CAMERA_DEPTH, CAMERA_HEIGHT, COLOR_DARK, COLOR_FINISH, COLOR_LIGHT,
-                       COLOR_START, DRAW_DISTANCE, FOG_DENSITY, HILL_SPEED, LANES, PLAYER_Z,
+                       COLOR_START, DRAW_DISTANCE, FOG_DENSITY, HILL_SPEED, KIND, LANES, PLAYER_Z,
                        ROAD_WIDTH, SEGMENT_LENGTH, SKY_SPEED, SPRITE_NAMES, SPRITE_SCALE,
                        SPRITE_SIZES, TREE_SPEED)
 
@@ -66,11 +66,11 @@ N_AHEAD = np.arange(DRAW_DISTANCE)
 FOG_FACTOR = np.exp(-FOG_DENSITY * (N_AHEAD / DRAW_DISTANCE) ** 2)  # exponentialFog(n/D)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 PLAYER_SCALE = CAMERA_DEPTH / PLAYER_Z
-KIND = {name: i for i, name in enumerate(SPRITE_NAMES)}
 # the player's sprite by [uphill][turning left, straight, right]
 PLAYER_KINDS = tuple(tuple(KIND[f"PLAYER_{'UPHILL_' if uphill else ''}{turn}"]
                            for turn in ("LEFT", "STRAIGHT", "RIGHT")) for uphill in (False, True))
-# draw-order slots inside one segment: cars, then roadside sprites, then the player (spec A8.6)
+# draw-order slots inside one segment: cars, then roadside sprites, then the player
+# (original_game.md A8.6)
 CAR_SLOT, SPRITE_SLOT, PLAYER_SLOT = 0, 1 << 20, 1 << 21
 SEGMENT_SLOTS = 1 << 22
 # Rows of an instance table (sprites and cars, one column each; float64 holds every value
@@ -169,7 +169,8 @@ def _screen_transform(width, height):
 
 
 def project(road, position, player_x, width, height):
-    """Project segments base..base+D-1 like spec A8 steps 1-5, all n at once (road: RoadArrays)."""
+    """Project segments base..base+D-1 like original_game.md A8 steps 1-5, all n at once
+    (road: RoadArrays)."""
     base = int(position // SEGMENT_LENGTH) % road.n_segments
     base_percent = (position % SEGMENT_LENGTH) / SEGMENT_LENGTH
     player_z = position + PLAYER_Z
@@ -336,7 +337,7 @@ def background_layer(name, width, height):
 
 
 def format_lap_time(seconds):
-    """The HUD's time format: m.ss.t, or s.t under a minute (spec A2)."""
+    """The HUD's time format: m.ss.t, or s.t under a minute (original_game.md A2)."""
     tenths = int(seconds * 10) % 10
     whole = int(seconds)
     if whole >= 60:
@@ -445,8 +446,8 @@ class Renderer:
 
     # --- passes ---
     def _background(self, player, player_y, out):
-        """Sky, hills and trees (spec A8 "Background") on all of `out`. The layers move only
-        on curves and hills, so the last composite is kept and reused."""
+        """Sky, hills and trees (original_game.md A8 "Background") on all of `out`. The layers
+        move only on curves and hills, so the last composite is kept and reused."""
         strip, lift = 2 * self.width, self.resolution
         placement = (math.floor(lift * SKY_SPEED * player_y + 0.5),
                      math.floor(strip * player.sky_offset) % strip,
@@ -491,7 +492,7 @@ class Renderer:
     def _instances(self, proj, traffic):
         """The instance table of every roadside sprite and car on segments n = 1..D-1, in
         drawing order; None if there are none. n = 0 never gets its sprites or cars drawn
-        (spec A12.5)."""
+        (original_game.md A12.5)."""
         table = self.sprite_table[:, self.nearer_from[proj.base + DRAW_DISTANCE]:
                                   self.nearer_from[proj.base + 1]]
         if traffic is None or not len(traffic.z):

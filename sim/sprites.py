@@ -5,7 +5,8 @@ size and box-filtered down (cheap anti-aliasing of colour edges), then its alpha
 (0 or 255) so the renderer can composite sprites with "nearest opaque pixel wins". Shapes are
 bold and high-contrast so they stay recognisable when the agent sees them a few pixels wide.
 
-sprite(name) -> (h, w, 4) uint8 RGBA at the source size of spec A10 (sim.track.SPRITE_SIZES).
+sprite(name) -> (h, w, 4) uint8 RGBA at the source size of original_game.md A10
+(sim.track.SPRITE_SIZES).
 background(layer) -> (480, 1280, 4) uint8 RGBA strip, seamless left to right (x = 0 follows
     x = 1279); layer is "sky" (opaque), "hills" or "trees" (transparent above their outline).
 Both are built once and cached.
@@ -350,7 +351,8 @@ def _sprite_image(name, w, h):
 
 @functools.cache
 def sprite(name):
-    """The (h, w, 4) uint8 RGBA bitmap of sprite `name` at its source size (spec A10)."""
+    """The (h, w, 4) uint8 RGBA bitmap of sprite `name` at its source size
+    (original_game.md A10)."""
     if name not in SPRITE_SIZES:
         raise ValueError(f"unknown sprite {name!r}; expected one of {tuple(SPRITE_SIZES)}")
     w, h = SPRITE_SIZES[name]

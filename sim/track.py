@@ -3,16 +3,16 @@
 A track is a list of segments of length SEGMENT_LENGTH laid end to end along z. Each segment has
 a `curve` (the lateral shift the renderer accumulates, never integrated into world x), the world
 heights of its near and far edges (y1, y2; continuous, y1[n] == y2[n-1]), a colour band and a list
-of roadside sprites (stored CSR-style as flat arrays). All of it follows spec Part A (A2, A6, A7,
-A10) of javascript-racer v4-final; the layouts "v2", "v4" and "straight" reproduce the game's v2,
-v4 and v1 tracks segment for segment.
+of roadside sprites (stored CSR-style as flat arrays). All of it follows original_game.md Part A
+(A2, A6, A7, A10) of javascript-racer v4-final; the layouts "v2", "v4" and "straight"
+reproduce the game's v2, v4 and v1 tracks segment for segment.
 
 Deviations from JavaScript Racer:
 - Random draws (sprite placement; cars in sim.physics) come from a numpy Generator, drawn in
   vectorised blocks rather than in the game's Math.random order, so the same seed gives the same
   world. randomInt/randomChoice keep the game's rounding, floor(lo + (hi-lo)U + 0.5), so their
-  endpoints keep half the weight of interior values (spec A3) on purpose: TREE1 and BOULDER3 are
-  half as common as the other plants, BILLBOARD01/09 and CAR01/TRUCK likewise.
+  endpoints keep half the weight of interior values (original_game.md A3) on purpose: TREE1 and
+  BOULDER3 are half as common as the other plants, BILLBOARD01/09 and CAR01/TRUCK likewise.
 - Every layout gets the START band (segments 6 and 7) and the FINISH band (last 3 segments);
   v1, v2 and v4 all do this in the game.
 - Sprites can be placed on any layout with the v4 rules; rules that would put a sprite past the
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-# --- constants (spec A2) ---
+# --- constants (original_game.md A2) ---
 FPS = 60
 STEP = 1 / FPS
 SEGMENT_LENGTH = 200
@@ -41,9 +41,9 @@ DRAW_DISTANCE = 300
 FOG_DENSITY = 5
 MAX_SPEED = SEGMENT_LENGTH / STEP  # 12000: at most one segment per physics step
 ACCEL = MAX_SPEED / 5
-BREAKING = -MAX_SPEED
+BRAKING = -MAX_SPEED
 DECEL = -MAX_SPEED / 5
-OFF_ROAD_DECEL = -MAX_SPEED / 2  # the game's second declaration wins (spec A12.1)
+OFF_ROAD_DECEL = -MAX_SPEED / 2  # the game's second declaration wins (original_game.md A12.1)
 OFF_ROAD_LIMIT = MAX_SPEED / 4
 CENTRIFUGAL = 0.3
 SKY_SPEED = 0.001
@@ -51,7 +51,7 @@ HILL_SPEED = 0.002
 TREE_SPEED = 0.003
 TOTAL_CARS = 200
 
-# --- sprites (spec A10): source size in pixels, in the sheet's order ---
+# --- sprites (original_game.md A10): source size in pixels, in the sheet's order ---
 SPRITE_SIZES = {
     "PALM_TREE": (215, 540),
     "BILLBOARD08": (385, 265),
@@ -104,17 +104,20 @@ CARS = tuple(KIND[name] for name in ("CAR01", "CAR02", "CAR03", "CAR04", "SEMI",
 COLOR_LIGHT, COLOR_DARK, COLOR_START, COLOR_FINISH = 0, 1, 2, 3
 
 
-class ROAD:
-    """The game's named section sizes (spec A6): lengths in segments, hills in segment lengths."""
+# The game's named section sizes (its ROAD.LENGTH, ROAD.HILL, ROAD.CURVE; original_game.md A6).
+class SectionLength:
+    """Segments in each of a section's enter, hold and leave parts."""
+    NONE, SHORT, MEDIUM, LONG = 0, 25, 50, 100
 
-    class LENGTH:
-        NONE, SHORT, MEDIUM, LONG = 0, 25, 50, 100
 
-    class HILL:
-        NONE, LOW, MEDIUM, HIGH = 0, 20, 40, 60
+class HillHeight:
+    """How far a section rises, in segment lengths."""
+    NONE, LOW, MEDIUM, HIGH = 0, 20, 40, 60
 
-    class CURVE:
-        NONE, EASY, MEDIUM, HARD = 0, 2, 4, 6
+
+class CurveStrength:
+    """A section's curve: the lateral shift per segment that the renderer accumulates."""
+    NONE, EASY, MEDIUM, HARD = 0, 2, 4, 6
 
 
 @dataclass
@@ -140,7 +143,7 @@ class Track:
         self.length = self.n_segments * SEGMENT_LENGTH
 
 
-# --- easing (spec A3) ---
+# --- easing (original_game.md A3) ---
 def ease_in(a, b, p):
     return a + (b - a) * p * p
 
@@ -185,31 +188,32 @@ class RoadBuilder:
 
     # The v4 helpers; defaults go through JS `||`, so 0 also falls back to the default.
     def add_straight(self, num=0):
-        num = num or ROAD.LENGTH.MEDIUM
+        num = num or SectionLength.MEDIUM
         self.add_road(num, num, num, 0, 0)
 
     def add_hill(self, num=0, height=0):
-        num = num or ROAD.LENGTH.MEDIUM
-        height = height or ROAD.HILL.MEDIUM
+        num = num or SectionLength.MEDIUM
+        height = height or HillHeight.MEDIUM
         self.add_road(num, num, num, 0, height)
 
     def add_curve(self, num=0, curve=0, height=0):
-        num = num or ROAD.LENGTH.MEDIUM
-        curve = curve or ROAD.CURVE.MEDIUM
+        num = num or SectionLength.MEDIUM
+        curve = curve or CurveStrength.MEDIUM
         self.add_road(num, num, num, curve, height)
 
     def add_low_rolling_hills(self, num=0, height=0):
-        num = num or ROAD.LENGTH.SHORT
-        height = height or ROAD.HILL.LOW
-        easy = ROAD.CURVE.EASY
+        num = num or SectionLength.SHORT
+        height = height or HillHeight.LOW
+        easy = CurveStrength.EASY
         for curve, hill in ((0, height / 2), (0, -height), (easy, height), (0, 0),
                             (-easy, height / 2), (0, 0)):
             self.add_road(num, num, num, curve, hill)
 
     def add_s_curves(self):
-        m, easy, medium, low = ROAD.LENGTH.MEDIUM, ROAD.CURVE.EASY, ROAD.CURVE.MEDIUM, ROAD.HILL.LOW
-        for curve, hill in ((-easy, 0), (medium, ROAD.HILL.MEDIUM), (easy, -low),
-                            (-easy, ROAD.HILL.MEDIUM), (-medium, -ROAD.HILL.MEDIUM)):
+        m, easy, medium = SectionLength.MEDIUM, CurveStrength.EASY, CurveStrength.MEDIUM
+        low, high = HillHeight.LOW, HillHeight.MEDIUM
+        for curve, hill in ((-easy, 0), (medium, high), (easy, -low), (-easy, high),
+                            (-medium, -high)):
             self.add_road(m, m, m, curve, hill)
 
     def add_bumps(self):
@@ -218,7 +222,7 @@ class RoadBuilder:
 
     def add_downhill_to_end(self, num=0):
         num = num or 200
-        self.add_road(num, num, num, -ROAD.CURVE.EASY, -self.last_y() / SEGMENT_LENGTH)
+        self.add_road(num, num, num, -CurveStrength.EASY, -self.last_y() / SEGMENT_LENGTH)
 
     def build(self, name):
         """The finished Track, without sprites (see with_sprites)."""
@@ -252,24 +256,24 @@ def _layout_straight(road):
 
 
 def _layout_v2(road):
-    """v2.curves: curves only (spec A6 table), 4,221 segments."""
-    road.add_straight(ROAD.LENGTH.SHORT / 4)
+    """v2.curves: curves only (original_game.md A6 table), 4,221 segments."""
+    road.add_straight(SectionLength.SHORT / 4)
     road.add_s_curves()
-    road.add_straight(ROAD.LENGTH.LONG)
-    road.add_curve(ROAD.LENGTH.MEDIUM, ROAD.CURVE.MEDIUM)
-    road.add_curve(ROAD.LENGTH.LONG, ROAD.CURVE.MEDIUM)
+    road.add_straight(SectionLength.LONG)
+    road.add_curve(SectionLength.MEDIUM, CurveStrength.MEDIUM)
+    road.add_curve(SectionLength.LONG, CurveStrength.MEDIUM)
     road.add_straight()
     road.add_s_curves()
-    road.add_curve(ROAD.LENGTH.LONG, -ROAD.CURVE.MEDIUM)
-    road.add_curve(ROAD.LENGTH.LONG, ROAD.CURVE.MEDIUM)
+    road.add_curve(SectionLength.LONG, -CurveStrength.MEDIUM)
+    road.add_curve(SectionLength.LONG, CurveStrength.MEDIUM)
     road.add_straight()
     road.add_s_curves()
-    road.add_curve(ROAD.LENGTH.LONG, -ROAD.CURVE.EASY)
+    road.add_curve(SectionLength.LONG, -CurveStrength.EASY)
 
 
 def _layout_v4(road):
-    """v4.final resetRoad (spec A6 table), 6,705 segments."""
-    L, H, C = ROAD.LENGTH, ROAD.HILL, ROAD.CURVE
+    """v4.final resetRoad (original_game.md A6 table), 6,705 segments."""
+    L, H, C = SectionLength, HillHeight, CurveStrength
     road.add_straight(L.SHORT)
     road.add_low_rolling_hills()
     road.add_s_curves()
@@ -292,7 +296,7 @@ def _layout_v4(road):
 
 def _layout_easy(road):
     """A short learning track: a straight, then gentle EASY bends both ways (375 segments)."""
-    S, E = ROAD.LENGTH.SHORT, ROAD.CURVE.EASY
+    S, E = SectionLength.SHORT, CurveStrength.EASY
     road.add_straight(S)
     road.add_curve(S, E)
     road.add_straight(S)
@@ -341,16 +345,16 @@ def random_track(seed, hills=False, min_segments=3000):
     """
     layout_rng = np.random.default_rng(seed)
     road = RoadBuilder(hills=hills)
-    road.add_straight(ROAD.LENGTH.SHORT)
-    lengths = (ROAD.LENGTH.SHORT, ROAD.LENGTH.MEDIUM, ROAD.LENGTH.LONG)
-    heights = (-ROAD.HILL.LOW, 0, 0, ROAD.HILL.LOW, ROAD.HILL.MEDIUM)
+    road.add_straight(SectionLength.SHORT)
+    lengths = (SectionLength.SHORT, SectionLength.MEDIUM, SectionLength.LONG)
+    heights = (-HillHeight.LOW, 0, 0, HillHeight.LOW, HillHeight.MEDIUM)
     while len(road.curve) < min_segments:
         kind = layout_rng.choice(("curve", "curve", "s_curves", "straight"))
         num = int(layout_rng.choice(lengths))
         height = int(layout_rng.choice(heights))
         if kind == "curve":
-            curve = int(layout_rng.choice((-ROAD.CURVE.MEDIUM, -ROAD.CURVE.EASY,
-                                           ROAD.CURVE.EASY, ROAD.CURVE.MEDIUM)))
+            curve = int(layout_rng.choice((-CurveStrength.MEDIUM, -CurveStrength.EASY,
+                                           CurveStrength.EASY, CurveStrength.MEDIUM)))
             road.add_road(num, num, num, curve, height)
         elif kind == "s_curves":
             road.add_s_curves()
@@ -359,14 +363,14 @@ def random_track(seed, hills=False, min_segments=3000):
     if hills:
         road.add_downhill_to_end()
     else:
-        road.add_straight(ROAD.LENGTH.SHORT)
+        road.add_straight(SectionLength.SHORT)
     return road.build(f"random-{seed}")
 
 
-# --- sprites (spec A7) ---
+# --- sprites (original_game.md A7) ---
 def js_random_int(lo, hi, u):
     """The game's randomInt for uniforms u: Math.round(lo + (hi-lo)u), so the two endpoints get
-    half the weight of the interior values (spec A3). Works on arrays."""
+    half the weight of the interior values (original_game.md A3). Works on arrays."""
     return np.floor(lo + (hi - lo) * u + 0.5).astype(np.int64)
 
 

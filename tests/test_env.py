@@ -9,10 +9,10 @@ from gymnasium.utils.env_checker import check_env
 import sim
 from sim.env import ACTION_SETS
 from sim.render import to_gray
-from sim.rewards import REWARDS, in_lane, lane, speed_fraction
+from sim.rewards import REWARD_ALIASES, REWARDS, in_lane, lane, speed_fraction
 
 INFO_KEYS = {"speed", "max_speed", "x", "collision", "off_road", "in_lane", "lane", "progress",
-             "lap", "lap_time", "segment", "turns_completed", "distance"}
+             "lap", "lap_time", "last_lap_time", "segment", "turns_completed", "distance"}
 LEFT, RIGHT, FASTER = 0, 1, 2
 
 
@@ -107,7 +107,7 @@ def test_reward_is_the_mean_of_the_frames_and_terminal_frame_alone():
         recorder.seen.clear()
         _, reward, terminated, _, info = env.step(LEFT)
     last = recorder.seen[-1]
-    assert last["off_road"] and info["off_road"] and info["x"] < -0.8 and info["lane"] is None
+    assert last["off_road"] and info["off_road"] and info["x"] < -0.8 and info["lane"] == -1
     assert reward == last["x"] + 1.0  # only the terminal frame counts
     summed = gym.make("Racer-v0", reward_fn=Recorder(), reward_reduce="sum")
     summed.reset(seed=0)
@@ -124,7 +124,7 @@ def test_r2_terminal_reward_off_road():
     assert reward == -0.8
 
 
-def telemetry(speed=6000.0, x=0.0, collision=None, off_road=False, progress=0.5):
+def telemetry(speed=6000.0, x=0.0, collision="", off_road=False, progress=0.5):
     return {"speed": speed, "max_speed": 12000.0, "x": x, "collision": collision,
             "off_road": off_road, "in_lane": in_lane(x), "progress": progress}
 
@@ -141,15 +141,24 @@ def test_reward_known_answers():
     assert r2(telemetry(collision="sprite", off_road=True)) == -1  # collision first
     assert r2(telemetry(off_road=True, speed=0.0)) == -0.8          # then off road
     assert r2(telemetry(speed=0.0)) == -1
-    assert REWARDS["raphie"] is r2
-    assert REWARDS["rishi-1"](telemetry(speed=600.0)) == pytest.approx(0.7)
+    saturating = REWARDS["saturating-speed"]
+    assert saturating(telemetry(speed=600.0)) == pytest.approx(0.7)  # 0.2 + 10 * 0.05
+    assert saturating(telemetry(speed=1200.0)) == 1.0                 # capped from S = 0.08 on
+    assert saturating(telemetry(speed=0.0)) == -0.1 and saturating(telemetry(x=0.9,
+                                                                            off_road=True)) == -0.5
+
+
+def test_old_reward_names_are_aliases():
+    assert REWARD_ALIASES == {"rishi": "R1", "raphie": "R2", "rishi-1": "saturating-speed"}
+    for alias, name in REWARD_ALIASES.items():
+        assert REWARDS[alias] is REWARDS[name]
     assert REWARDS["position"](telemetry(progress=0.2)) == pytest.approx(0.6)
 
 
 def test_in_lane_and_lane():
     assert [in_lane(x) for x in (0.0, 0.2, 0.21, 0.49, 0.5, -0.65, 0.8, 0.81)] == \
         [True, True, False, False, True, True, True, False]
-    assert [lane(x, False) for x in (-0.5, 0.0, 0.5)] == [0, 1, 2] and lane(0.9, True) is None
+    assert [lane(x, False) for x in (-0.5, 0.0, 0.5)] == [0, 1, 2] and lane(0.9, True) == -1
 
 
 def test_named_reward_r1_through_the_env():
@@ -247,7 +256,7 @@ def test_render_human_view():
     ({"render_width": 0}, "render_width"), ({"x_bound": 0}, "x_bound"),
     ({"x_bound": -1.0}, "-1.0"), ({"reward_reduce": "max"}, "'max'"),
     ({"max_steps": 0}, "max_steps"), ({"traffic": -1}, "traffic"),
-    ({"render_mode": "human"}, "'human'"), ({"reward_fn": 3}, "reward_fn"),
+    ({"render_mode": "window"}, "'window'"), ({"reward_fn": 3}, "reward_fn"),
     ({"track": "random", "track_seed": "a"}, "track_seed"), ({"track_seed": -1}, "-1"),
 ])
 def test_bad_arguments_raise_value_error_naming_the_value(kwargs, value):
