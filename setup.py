@@ -1,10 +1,13 @@
-"""Builds the C++ extension replay_ext._rank_heap; everything else is in pyproject.toml."""
+"""Builds the C++ extension replay_ext._rank_heap and lists the docs a wheel installs; everything
+else is in pyproject.toml."""
+import glob
 import sys
 
 from pybind11.setup_helpers import Pybind11Extension
 from setuptools import setup
 
 extra_compile_args = [] if sys.platform == "win32" else ["-Wall", "-Wextra", "-O3"]
+DOCS = "share/doc/dqn-racer"  # under sys.prefix, with the repository's layout so links work
 
 setup(
     ext_modules=[
@@ -16,5 +19,10 @@ setup(
             cxx_std=17,
             extra_compile_args=extra_compile_args,
         )
+    ],
+    data_files=[
+        (DOCS, ["README.md", "tutorial.md"]),
+        (f"{DOCS}/docs", sorted(glob.glob("docs/*.png") + glob.glob("docs/*.gif"))),
+        (f"{DOCS}/results", ["results/README.md", *sorted(glob.glob("results/*.png"))]),
     ],
 )
