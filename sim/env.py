@@ -25,7 +25,7 @@ from sim.render import Renderer, to_gray
 from sim.rewards import REWARDS, in_lane, lane
 from sim.track import (MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH, STEP, TRACK_NAMES, make_track,
                        random_track, with_sprites)
-from sim.window import Window, lap_caption
+from sim.window import Window, import_pygame, lap_caption
 
 SUB_FRAMES = 4           # rendered frames per agent step (the page's action repeat)
 PHYSICS_PER_FRAME = 3    # 0.05 s per frame at 60 Hz
@@ -305,7 +305,6 @@ class RacerEnv(gym.Env):
         """Arrow keys (pygame key codes) -> action, for gymnasium.utils.play: left/right steer,
         up is faster, down is slower. Every key combination of the action set is mapped; with
         action_set "9" no key at all is action 8 ("noop"), play's `noop` argument."""
-        from sim.window import import_pygame
         pygame = import_pygame()
         codes = (pygame.K_LEFT, pygame.K_RIGHT, pygame.K_UP, pygame.K_DOWN)  # KEY_NAMES' order
         table = {}

@@ -1,4 +1,5 @@
 """RacerEnv through Gymnasium: API conformance, determinism, stepping, rewards, validation."""
+import sys
 import warnings
 
 import gymnasium as gym
@@ -241,6 +242,16 @@ def test_turns_completed_on_the_easy_track():
         action = LEFT if info["x"] > 0.1 else RIGHT if info["x"] < -0.1 else FASTER
         _, _, terminated, truncated, info = env.step(action)
     assert truncated and info["turns_completed"] == len(env.unwrapped.track.sections) == 2
+
+
+def test_the_env_runs_without_pygame(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pygame", None)  # `import pygame` now fails
+    env = gym.make("Racer-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(FASTER)
+    assert env.render().shape == (360, 480, 3)
+    with pytest.raises(gym.error.DependencyNotInstalled, match=r"dqn-racer\[play\]"):
+        env.unwrapped.get_keys_to_action()
 
 
 def test_render_human_view():
