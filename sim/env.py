@@ -141,7 +141,8 @@ class RacerEnv(gym.Env):
     - lane (int): 0 left, 1 centre, 2 right, -1 when off_road.
     - progress (float, fraction of the lap): the camera's position along the lap, in [0, 1).
     - segment (int): the player's segment, 0 to n_segments - 1.
-    - lap (int): start-line crossings after the first, i.e. laps completed.
+    - lap (int): laps completed: start-line crossings with the lap clock running (from the
+      start line, the first crossing only starts the clock).
     - lap_time (float, s of game time): time on the current lap, as the HUD shows it (the game
       starts the clock once the car is past the start line).
     - last_lap_time (float, s of game time): the last completed lap, 0.0 before the first.

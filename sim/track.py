@@ -211,9 +211,9 @@ class RoadBuilder:
 
     def add_s_curves(self):
         m, easy, medium = SectionLength.MEDIUM, CurveStrength.EASY, CurveStrength.MEDIUM
-        low, high = HillHeight.LOW, HillHeight.MEDIUM
-        for curve, hill in ((-easy, 0), (medium, high), (easy, -low), (-easy, high),
-                            (-medium, -high)):
+        low, rise = HillHeight.LOW, HillHeight.MEDIUM
+        for curve, hill in ((-easy, 0), (medium, rise), (easy, -low), (-easy, rise),
+                            (-medium, -rise)):
             self.add_road(m, m, m, curve, hill)
 
     def add_bumps(self):
