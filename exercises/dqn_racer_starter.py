@@ -598,7 +598,7 @@ def drive_episodes(args, policy, label, quiet=False):
             stack.push(obs)
             speeds.append(info["speed"] / info["max_speed"])
             if info["lap"] > lap:
-                lap_times.append(info.get("last_lap_time"))
+                lap_times.append(info["last_lap_time"])
         episodes.append(plumbing.episode_result(episode, info, terminated, speeds, lap_times))
         if not quiet:
             plumbing.print_episode(episodes[-1])
