@@ -1,0 +1,632 @@
+"""Run a paper experiment as one command: its variants x seeds of dqn_racer.py, on Ray.
+
+    python experiments/sweep.py experiments/sweeps/fig11.toml --out results
+    python experiments/sweep.py experiments/sweeps/*.toml --address auto    # an existing cluster
+    python experiments/sweep.py experiments/sweeps/fig11.toml --dry-run     # the plan, no runs
+
+A sweep file (experiments/sweeps/*.toml) holds the trainer flags all its trials share, the
+variants (name -> their own flags), the seeds, each trial's resources and the figures. A trial
+is one `python dqn_racer.py` run in its own folder <runs-dir>/<runs>/<variant>_s<seed> (<runs>:
+the file's `runs`, else its name). The run folders are the sweep's whole state: a finished trial
+(summary.json not interrupted, at its total steps) is skipped, any other continues with
+`dqn_racer.py --resume` where it saved (or starts again if it never saved), so the same command
+goes on where a stopped or killed sweep was, on any machine that sees the folders. A trial that
+fails is tried again up to --retries times and then reported; exit code 2 of the trainer (bad
+input) is reported at once. Trials of several files that share a folder run once.
+
+At the end it writes <out>/<name>_evaluations.csv (every trial's evaluations.csv rows with sweep,
+variant and seed), draws the file's figures with plot_runs.py or eval_checkpoints.py once their
+trials have finished, and prints the last evaluation of each variant: the mean over its finished
+seeds and the lowest and highest. Exit codes: 0 every trial finished, 1 some failed, 2 a bad
+sweep file (nothing started), 130 stopped (Ctrl-C or SIGTERM; the running trials saved).
+"""
+import argparse
+import contextlib
+import csv
+import ctypes
+import dataclasses
+import glob
+import json
+import os
+import pathlib
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+import dqn_racer  # noqa: E402
+
+TRAINER = str(ROOT / "dqn_racer.py")
+SWEEP_KEYS = {"description", "runs", "seeds", "flags", "variants", "resources", "evaluation",
+              "figures"}
+RESOURCE_KEYS = {"threads", "gpus"}
+EVALUATION_KEYS = {"flags", "columns"}
+FIGURE_KEYS = {"out", "groups", "evaluations", "metric", "until", "smooth", "window", "title"}
+SUMMARY_COLUMNS = ("mean_turns_completed", "laps", "crashes_per_lap")
+# Trainer settings the sweep sets itself, per trial.
+SET_BY_SWEEP = ("run_name", "runs_dir", "seed", "resume", "eval", "threads", "device")
+# Settings a run folder may differ in from its trial and still be that trial's run.
+NOT_COMPARED = ("runs_dir", "resume", "device", "threads", "checkpoint_every", "tensorboard")
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+RESUME_FILES = ("resume.pt", "resume.state")  # the trainer's newer name first
+LOG = "sweep.log"  # in each run folder: every attempt's command and the trainer's output
+
+
+class SweepError(ValueError):
+    """A bad sweep file or a run folder that belongs to other settings: nothing is started."""
+
+
+@dataclasses.dataclass(eq=False)
+class Trial:
+    variant: str
+    seed: int
+    folder: str
+    flags: list      # the trainer's flags for a fresh start, without --threads and --device
+    settings: dict   # the trainer's settings those flags give (what config.json will hold)
+    threads: int
+    gpus: float
+
+    @property
+    def name(self):
+        return os.path.join(os.path.basename(os.path.dirname(self.folder)),
+                            os.path.basename(self.folder))
+
+
+@dataclasses.dataclass
+class Sweep:
+    name: str
+    runs_folder: str
+    trials: list
+    columns: tuple
+    figures: list
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep file.
+# ---------------------------------------------------------------------------------------------
+
+
+def check_keys(table, allowed, where):
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise SweepError(f"{where}: unknown key {unknown[0]!r}; the keys are {sorted(allowed)}")
+
+
+def flag_list(value, where):
+    if not isinstance(value, str):
+        raise SweepError(f"{where} must be a string of trainer flags, got {value!r}")
+    return shlex.split(value)
+
+
+def trainer_settings(flags, where):
+    """(the flags given, the trainer's settings they give: a dict of dqn_racer.Args), checked by
+    the trainer's own parser and validate(); SweepError naming the first problem."""
+    parser = dqn_racer.build_parser()
+
+    def refuse(message):
+        raise SweepError(f"{where}: {message}")
+
+    parser.error = refuse  # argparse would print the usage and exit
+    given = vars(parser.parse_args(flags))
+    try:
+        args = dqn_racer.Args(**given)
+        dqn_racer.validate(args)
+    except ValueError as error:
+        raise SweepError(f"{where}: {error}") from None
+    return given, dataclasses.asdict(args)
+
+
+def check_figure(figure, variants, where):
+    check_keys(figure, FIGURE_KEYS, where)
+    if not isinstance(figure.get("out"), str) or not figure["out"].endswith(".png"):
+        raise SweepError(f"{where}: 'out' must be the name of a .png file")
+    if ("groups" in figure) == ("evaluations" in figure):
+        raise SweepError(f"{where}: give either 'groups' (label = variant, drawn by plot_runs.py) "
+                         f"or 'evaluations' (variants, drawn by eval_checkpoints.py)")
+    named = (list(figure["groups"].values()) if isinstance(figure.get("groups"), dict)
+             else figure.get("groups", figure.get("evaluations")))
+    if not isinstance(named, list) or not named:
+        raise SweepError(f"{where}: 'groups' must be a table label = variant, 'evaluations' a "
+                         f"list of variants")
+    for variant in named:
+        if variant not in variants:
+            raise SweepError(f"{where}: no variant {variant!r}")
+    import plot_runs
+
+    if figure.get("metric", "rolling_reward") not in plot_runs.METRICS:
+        raise SweepError(f"{where}: metric {figure['metric']!r} is unknown; choose one of "
+                         f"{plot_runs.METRICS}")
+    for key in ("until", "smooth", "window"):
+        if key in figure and (type(figure[key]) is not int or figure[key] <= 0):
+            raise SweepError(f"{where}: {key} must be a positive integer, got {figure[key]!r}")
+
+
+def load_sweep(path, runs_dir):
+    """The Sweep of one file, every trial's flags checked by the trainer; SweepError if not."""
+    name = pathlib.Path(path).stem
+    try:
+        with open(path, "rb") as f:
+            spec = tomllib.load(f)
+    except OSError as error:
+        raise SweepError(f"{path}: {error.strerror}") from None
+    except tomllib.TOMLDecodeError as error:  # a variant named twice is one of these
+        raise SweepError(f"{path}: not valid TOML ({error})") from None
+    check_keys(spec, SWEEP_KEYS, path)
+    seeds = spec.get("seeds")
+    if (not isinstance(seeds, list) or not seeds
+            or not all(type(seed) is int and seed >= 0 for seed in seeds)):
+        raise SweepError(f"{path}: 'seeds' must be a list of non-negative integers, "
+                         f"got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise SweepError(f"{path}: a seed is listed twice in {seeds}")
+    variants = spec.get("variants")
+    if not isinstance(variants, dict) or not variants:
+        raise SweepError(f"{path}: no [variants] table (name = \"its trainer flags\")")
+    resources = spec.get("resources", {})
+    check_keys(resources, RESOURCE_KEYS, f"{path} [resources]")
+    threads, gpus = resources.get("threads", 1), resources.get("gpus", 0)
+    if type(threads) is not int or threads < 1:
+        raise SweepError(f"{path}: [resources] threads must be an integer >= 1, got {threads!r}")
+    if type(gpus) not in (int, float) or gpus < 0:
+        raise SweepError(f"{path}: [resources] gpus must be a number >= 0, got {gpus!r}")
+    evaluation = spec.get("evaluation", {})
+    check_keys(evaluation, EVALUATION_KEYS, f"{path} [evaluation]")
+    columns = tuple(evaluation.get("columns", SUMMARY_COLUMNS))
+    for column in columns:
+        if column not in dqn_racer.EVALUATIONS:
+            raise SweepError(f"{path}: [evaluation] column {column!r} is not one of the "
+                             f"trainer's evaluations.csv columns {dqn_racer.EVALUATIONS}")
+    runs = spec.get("runs", name)
+    if not isinstance(runs, str) or not NAME.fullmatch(runs):
+        raise SweepError(f"{path}: 'runs' must be a folder name, got {runs!r}")
+    runs_folder = os.path.join(os.path.abspath(runs_dir), runs)
+    shared = (flag_list(spec.get("flags", ""), f"{path}: 'flags'")
+              + flag_list(evaluation.get("flags", ""), f"{path}: [evaluation] flags"))
+
+    trials = []
+    for variant, value in variants.items():
+        where = f"{path}: variant {variant!r}"
+        if not NAME.fullmatch(variant):
+            raise SweepError(f"{where}: a variant name must be letters, digits and _.+- "
+                             f"(it names run folders)")
+        flags = shared + flag_list(value, where)
+        given, _ = trainer_settings(flags, where)
+        for key in SET_BY_SWEEP:
+            if key in given:
+                raise SweepError(f"{where}: --{key.replace('_', '-')} is set by the sweep")
+        for seed in seeds:
+            run_name = f"{variant}_s{seed}"
+            trial_flags = flags + ["--seed", str(seed), "--runs-dir", runs_folder,
+                                   "--run-name", run_name]
+            _, settings = trainer_settings(trial_flags, where)
+            trials.append(Trial(variant, seed, os.path.join(runs_folder, run_name), trial_flags,
+                                settings, threads, gpus))
+    figures = spec.get("figures", [])
+    if not isinstance(figures, list):
+        raise SweepError(f"{path}: figures must be [[figures]] tables")
+    for index, figure in enumerate(figures):
+        check_figure(figure, variants, f"{path}: figure {index + 1}")
+    return Sweep(name, runs_folder, trials, columns, figures)
+
+
+def differences(settings, saved):
+    """The settings (names) in which a run's config.json differs from a trial's."""
+    return [key for key in settings
+            if key in saved and key not in NOT_COMPARED and saved[key] != settings[key]]
+
+
+def distinct_trials(sweeps):
+    """The trials of all sweeps, one per run folder; SweepError where two give one folder
+    different settings or where a folder's config.json belongs to other settings."""
+    by_folder = {}
+    for sweep in sweeps:
+        for trial in sweep.trials:
+            first = by_folder.setdefault(trial.folder, trial)
+            differ = differences(trial.settings, first.settings)
+            if differ:
+                raise SweepError(f"two sweep files give {trial.folder} different settings "
+                                 f"({', '.join(differ)})")
+    for folder, trial in by_folder.items():
+        config = os.path.join(folder, "config.json")
+        if os.path.isfile(config):
+            with open(config) as f:
+                saved = json.load(f)
+            differ = differences(trial.settings, saved)
+            if differ:
+                key = differ[0]
+                raise SweepError(f"{folder} was run with --{key.replace('_', '-')} {saved[key]}, "
+                                 f"the sweep asks {trial.settings[key]}: move that folder away "
+                                 f"or name the variant differently")
+    return list(by_folder.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# One trial: its state on disk, and one attempt at it on a Ray worker.
+# ---------------------------------------------------------------------------------------------
+
+
+def finished(folder, total_steps):
+    """Whether the run in `folder` trained to the end: summary.json not interrupted, at
+    total_steps or more."""
+    try:
+        with open(os.path.join(folder, "summary.json")) as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return summary.get("interrupted") is False and summary.get("step", 0) >= total_steps
+
+
+def resume_file(folder):
+    """The run's resume file (resume.pt, or the older resume.state), or None."""
+    for name in RESUME_FILES:
+        if os.path.isfile(os.path.join(folder, name)):
+            return os.path.join(folder, name)
+    return None
+
+
+def trainer_command(folder, flags, threads, device):
+    """Continue the run in `folder` if it saved a resume file, else start it with `flags`."""
+    where = ["--threads", str(threads), "--device", device]
+    if resume_file(folder):
+        return [sys.executable, TRAINER, "--resume", folder, *where]
+    return [sys.executable, TRAINER, *flags, *where]
+
+
+def next_step(code, done, resumable, attempts, retries):
+    """What follows an attempt that ended with exit `code` (None: Ray lost the worker or its
+    node): 'done', 'failed' (bad input, exit 2, fails again; or no attempts left), else
+    'resume' or 'restart'."""
+    if done:
+        return "done"
+    if code == 2 or attempts > retries:
+        return "failed"
+    return "resume" if resumable else "restart"
+
+
+def die_with_parent():
+    """Popen's preexec_fn on Linux: the trainer gets SIGTERM when the Ray worker that started it
+    dies, so a killed sweep leaves no trainer writing to the run folder."""
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+
+
+def run_attempt(folder, flags, threads, device, attempt):
+    """One attempt at a trial (a Ray task): start or resume the trainer, append its output to
+    the run folder's sweep.log, return its exit code (negative: the signal that ended it). A Ray cancel (the sweep is stopped) passes SIGINT on: the trainer saves first."""
+    os.makedirs(folder, exist_ok=True)
+    command = trainer_command(folder, flags, threads, device)
+    with open(os.path.join(folder, LOG), "a") as log:
+        log.write(f"== attempt {attempt}, {socket.gethostname()}, {time.strftime('%F %T')}: "
+                  f"{shlex.join(command)}\n")
+        log.flush()
+        start = time.perf_counter()
+        trainer = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL, cwd=ROOT,
+                                   preexec_fn=die_with_parent if sys.platform == "linux" else None)
+        try:
+            trainer.wait()
+        except KeyboardInterrupt:  # ray.cancel: the sweep is being stopped
+            trainer.send_signal(signal.SIGINT)
+            trainer.wait()
+            raise
+        finally:
+            seconds = time.perf_counter() - start
+            log.write(f"== exit {trainer.returncode} after {seconds:.1f} s\n")
+    return trainer.returncode
+
+
+def last_words(folder):
+    """The last line the trainer wrote in the run's sweep.log (its error message)."""
+    try:
+        with open(os.path.join(folder, LOG), errors="replace") as f:
+            lines = [line.strip() for line in f if line.strip() and not line.startswith("== ")]
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
+
+
+def latest_row(path):
+    """The last row of a CSV as a dict (or None): the header and the file's last line only, so
+    polling a long metrics.csv stays cheap."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode()
+            f.seek(0, os.SEEK_END)
+            f.seek(max(len(header), f.tell() - 4096))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    if not lines or not lines[-1]:
+        return None
+    row = next(csv.DictReader([header, lines[-1]]))
+    return None if None in row.values() else row  # a half-written last line
+
+
+# ---------------------------------------------------------------------------------------------
+# Running the trials on Ray, with progress.
+# ---------------------------------------------------------------------------------------------
+
+
+def duration(seconds):
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
+def current_step(trial):
+    """The step of the trial's latest metrics.csv row (0 before its first episode ends)."""
+    row = latest_row(os.path.join(trial.folder, "metrics.csv"))
+    return (int(row["step"]), float(row["steps_per_second"])) if row else (0, 0.0)
+
+
+class Progress:
+    """Trials done, running and failed, and an ETA: the steps left over the summed steps/s of
+    the trials whose metrics.csv moved since the last look (each trial's own speed)."""
+
+    def __init__(self, total, done):
+        self.total, self.done, self.failed = total, done, 0
+        self.seen = {}
+
+    def watch(self, trial):
+        self.seen[trial] = current_step(trial)[0]
+
+    def line(self, active):
+        running, rate, left = 0, 0.0, 0
+        for trial in active:
+            step, steps_per_second = current_step(trial)
+            if step != self.seen.get(trial):
+                running += 1
+                rate += steps_per_second
+            self.seen[trial] = step
+            left += max(trial.settings["total_steps"] - step, 0)
+        eta = f"ETA {duration(left / rate)}" if rate > 0 else "no ETA yet"
+        return (f"{time.strftime('%H:%M:%S')} {self.done}/{self.total} done, {running} running, "
+                f"{len(active) - running} starting or waiting, {self.failed} failed; {eta}")
+
+
+def run_on_ray(trials, total, address, retries, progress_every, say=print):
+    """Run the trials to the end on Ray (local unless `address`); return {trial: reason} of those
+    that failed. Ctrl-C or SIGTERM: every running trial saves, then KeyboardInterrupt."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 logging_level="warning")
+    if __name__ != "__main__":  # workers cannot import this module by name: send its code
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    has_gpu = ray.cluster_resources().get("GPU", 0) > 0
+    if not has_gpu and any(trial.gpus for trial in trials):
+        say("no GPU in the Ray cluster: the trials run on CPU")
+    task = ray.remote(run_attempt)
+    attempts, running, failed = {}, {}, {}
+    progress = Progress(total, total - len(trials))
+
+    def submit(trial):
+        attempts[trial] = attempts.get(trial, 0) + 1
+        gpus = trial.gpus if has_gpu else 0
+        ref = task.options(num_cpus=trial.threads, num_gpus=gpus, max_retries=0,
+                           name=trial.name).remote(trial.folder, trial.flags, trial.threads,
+                                                   "cuda" if gpus else "cpu", attempts[trial])
+        running[ref] = trial
+        progress.watch(trial)
+
+    for trial in sorted(trials, key=lambda trial: -trial.settings["total_steps"]):
+        submit(trial)  # the longest first: the last trials to end are short ones
+    try:
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=progress_every)
+            for ref in ready:
+                trial = running.pop(ref)
+                try:
+                    code = ray.get(ref)
+                    ending = f"exit {code}"
+                except ray.exceptions.RayError as error:
+                    code, ending = None, str(error).strip().splitlines()[0]
+                step = next_step(code, finished(trial.folder, trial.settings["total_steps"]),
+                                 resume_file(trial.folder) is not None, attempts[trial], retries)
+                if step == "done":
+                    progress.done += 1
+                    say(f"{trial.name} finished")
+                elif step == "failed":
+                    progress.failed += 1
+                    failed[trial] = f"{ending} in attempt {attempts[trial]}: {last_words(trial.folder)}"
+                    say(f"{trial.name} FAILED, {failed[trial]}")
+                else:
+                    say(f"{trial.name} attempt {attempts[trial]} ended ({ending}): {step} "
+                        f"(attempt {attempts[trial] + 1} of {retries + 1})")
+                    submit(trial)
+            say(progress.line(list(running.values())))
+    except KeyboardInterrupt:
+        say(f"stopping: {len(running)} trials save their state")
+        for ref in running:
+            ray.cancel(ref)
+        ray.wait(list(running), num_returns=len(running), timeout=300)
+        raise
+    return failed
+
+
+# ---------------------------------------------------------------------------------------------
+# Collecting: the table, the figures, the summary.
+# ---------------------------------------------------------------------------------------------
+
+
+def read_evaluations(trial):
+    """The rows of a trial's evaluations.csv (dicts by column name; [] before the first)."""
+    try:
+        with open(os.path.join(trial.folder, "evaluations.csv"), newline="") as f:
+            return list(csv.DictReader(f))
+    except OSError:
+        return []
+
+
+def write_table(sweep, path):
+    """One CSV of every trial's evaluations: sweep, variant, seed, then the trainer's columns
+    (by name: a column only newer runs have stays empty for the others). Returns the rows."""
+    rows = [{"sweep": sweep.name, "variant": trial.variant, "seed": trial.seed, **row}
+            for trial in sweep.trials for row in read_evaluations(trial)]
+    columns = list(dict.fromkeys(key for row in rows for key in row)) or [
+        "sweep", "variant", "seed", *dqn_racer.EVALUATIONS]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, columns, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def summary_table(sweep, done):
+    """Lines of text: per variant, the last evaluation of each finished trial, as the mean over
+    seeds (lowest-highest) of each summary column."""
+    lines = [f"{sweep.name}: last evaluation of each finished trial, mean (lowest-highest) "
+             f"over seeds"]
+    header = ["variant", "trials", "step", *sweep.columns]
+    table = [header]
+    for variant in dict.fromkeys(trial.variant for trial in sweep.trials):
+        trials = [trial for trial in sweep.trials if trial.variant == variant]
+        last = [rows[-1] for rows in (read_evaluations(t) for t in trials if t in done) if rows]
+        cells = [variant, f"{len(last)}/{len(trials)}",
+                 "/".join(sorted({row["step"] for row in last}, key=int)) or "-"]
+        for column in sweep.columns:
+            values = [float(row[column]) for row in last if row.get(column, "") != ""]
+            cells.append(f"{sum(values) / len(values):.3g} ({min(values):.3g}-{max(values):.3g})"
+                         if values else "-")
+        table.append(cells)
+    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
+    lines += ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
+              for row in table]
+    return lines
+
+
+def draw_figure(sweep, figure, out_dir, done):
+    """Draw one [[figures]] entry with plot_runs.py (groups) or eval_checkpoints.py
+    (evaluations); a string saying why not where it cannot be drawn yet."""
+    out = os.path.join(out_dir, figure["out"])
+    variants = (list(figure["groups"].values()) if "groups" in figure
+                else figure["evaluations"])
+    trials = [trial for trial in sweep.trials if trial.variant in variants]
+    waiting = [trial.name for trial in trials if trial not in done]
+    if waiting:
+        return f"{out} not drawn: {len(waiting)} of its trials have not finished"
+    try:
+        if "evaluations" in figure:
+            import eval_checkpoints
+
+            eval_checkpoints.main(["--rows", *[os.path.join(trial.folder, "evaluations.csv")
+                                               for trial in trials], "--plot", out])
+        else:
+            argv = ["--out", out, "--metric", figure.get("metric", "rolling_reward")]
+            for key in ("until", "smooth", "window", "title"):
+                if key in figure:
+                    argv += [f"--{key}", str(figure[key])]
+            for label, variant in figure["groups"].items():
+                # the glob must find exactly this sweep's seeds (a shared folder may hold more)
+                pattern = os.path.join(sweep.runs_folder, glob.escape(variant) + "_s[0-9]*")
+                mine = {trial.folder for trial in trials if trial.variant == variant}
+                if set(glob.glob(pattern)) != mine:
+                    return (f"{out} not drawn: {pattern} also matches run folders of other "
+                            f"seeds; draw it with plot_runs.py")
+                argv += ["--group", label, pattern]
+            import plot_runs
+
+            plot_runs.main(argv)
+    except ImportError as error:
+        return f"{out} not drawn: {error} (figures need the `plots` extra)"
+    except (SystemExit, ValueError) as error:  # argparse's error() exits; print(error) above it
+        return f"{out} not drawn: {error}"
+    return None
+
+
+def collect(sweeps, out_dir, say=print):
+    """For each sweep: the evaluations table, the figures, the summary table."""
+    for sweep in sweeps:
+        done = {trial for trial in sweep.trials
+                if finished(trial.folder, trial.settings["total_steps"])}
+        folder = out_dir or sweep.runs_folder
+        table = os.path.join(folder, f"{sweep.name}_evaluations.csv")
+        rows = write_table(sweep, table)
+        say(f"wrote {table} ({len(rows)} evaluations of {len(sweep.trials)} trials)")
+        for figure in sweep.figures:
+            why_not = draw_figure(sweep, figure, folder, done)
+            if why_not:
+                say(why_not)
+        for line in summary_table(sweep, done):
+            say(line)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command.
+# ---------------------------------------------------------------------------------------------
+
+
+def stop_on_sigterm():
+    """SIGTERM (a cluster scheduler, `kill`) stops the sweep as Ctrl-C does."""
+    def interrupt(*_):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("sweeps", nargs="+", metavar="SWEEP.toml", help="sweep files")
+    parser.add_argument("--runs-dir", default="runs",
+                        help="the folder of the sweeps' run folders; on a cluster it must be on "
+                             "storage every node sees, at the same path (default: runs)")
+    parser.add_argument("--out", default="",
+                        help="folder of the tables and figures (default: each sweep's folder of "
+                             "runs)")
+    parser.add_argument("--address", default=None,
+                        help="a running Ray cluster (`ray start --head`): its address or auto; "
+                             "default: a Ray instance on this machine")
+    parser.add_argument("--retries", type=int, default=3,
+                        help="attempts after the first before a trial is reported failed")
+    parser.add_argument("--progress-every", type=float, default=60,
+                        help="seconds between progress lines")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print each trial's state and command, run nothing")
+    args = parser.parse_args(argv)
+    if args.retries < 0 or args.progress_every <= 0:
+        parser.error("--retries must be >= 0 and --progress-every > 0")
+    try:
+        sweeps = [load_sweep(path, args.runs_dir) for path in args.sweeps]
+        trials = distinct_trials(sweeps)
+    except SweepError as error:
+        print(f"sweep.py: error: {error}", file=sys.stderr)
+        return 2
+    todo = [trial for trial in trials if not finished(trial.folder, trial.settings["total_steps"])]
+    print(f"{len(trials)} trials: {len(trials) - len(todo)} finished, {len(todo)} to run",
+          flush=True)
+    if args.dry_run:
+        for trial in trials:
+            state = ("finished" if trial not in todo else
+                     "resumes" if resume_file(trial.folder) else "starts")
+            device = "cuda" if trial.gpus else "cpu"
+            print(f"{trial.name} {state}: "
+                  f"{shlex.join(trainer_command(trial.folder, trial.flags, trial.threads, device))}")
+        return 0
+    failed = {}
+    if todo:
+        stop_on_sigterm()
+        try:
+            failed = run_on_ray(todo, len(trials), args.address, args.retries,
+                                args.progress_every, say=lambda text: print(text, flush=True))
+        except KeyboardInterrupt:
+            print("stopped; the same command continues the sweep", flush=True)
+            return 130
+    collect(sweeps, args.out, say=lambda text: print(text, flush=True))
+    for trial, reason in failed.items():
+        print(f"failed: {trial.name}: {reason}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""experiments/sweep.py: a tiny sweep on a local Ray instance runs, survives a killed trial,
+does no work the second time; bad sweep files stop it before anything starts."""
+import csv
+import json
+import os
+import pathlib
+import signal
+import sys
+import threading
+import time
+
+import pytest
+
+ray = pytest.importorskip("ray")
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+import sweep  # noqa: E402
+
+TINY = """\
+seeds = [1, 2]
+flags = "--total-steps 300 --learning-starts 100 --replay-size 1000 --obs-size 36 --checkpoint-every 100"
+
+[variants]
+a = ""
+b = "--learning-rate 1e-3"
+
+[evaluation]
+flags = "--eval-every 100 --episodes 1 --eval-laps 1"
+columns = ["mean_turns_completed", "crashes"]
+
+[[figures]]
+out = "tiny.png"
+smooth = 2
+window = 300
+groups = { A = "a", B = "b" }
+"""
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    yield
+    ray.shutdown()
+
+
+def write(folder, name, text):
+    path = folder / name
+    path.write_text(text)
+    return str(path)
+
+
+def trainer_pids(marker):
+    """Pids of the trainer processes whose command line holds `marker` (a test's own tmp path)
+    and `--run-name b_s2`: processes this test started through the sweep."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                words = f.read().decode().split("\0")
+        except (OSError, ValueError):
+            continue
+        if any(marker in word for word in words) and "b_s2" in words and "dqn_racer.py" in " ".join(words):
+            pids.append(int(entry))
+    return pids
+
+
+def kill_when_saved(folder, marker, killed):
+    """SIGKILL trial b_s2's trainer once it has saved its first resume file (mid-run)."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not killed:
+        if sweep.resume_file(folder) and not sweep.finished(folder, 300):
+            for pid in trainer_pids(marker):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+        time.sleep(0.05)
+
+
+def snapshot(folder):
+    return {path: (path.stat().st_mtime_ns, path.stat().st_size)
+            for path in pathlib.Path(folder).rglob("*") if path.is_file()}
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="finds the trainer to kill in /proc")
+def test_tiny_sweep_survives_a_killed_trial_and_then_does_no_work(tmp_path, local_ray, capsys,
+                                                                  monkeypatch):
+    spec = write(tmp_path, "tiny.toml", TINY)
+    runs = tmp_path / "runs"
+    killed = []
+    killer = threading.Thread(target=kill_when_saved,
+                              args=(str(runs / "tiny" / "b_s2"), str(tmp_path), killed))
+    killer.start()
+    code = sweep.main([spec, "--runs-dir", str(runs), "--progress-every", "5"])
+    killer.join()
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert killed, "the trainer of b_s2 was not found to kill"
+
+    folders = sorted(path.name for path in (runs / "tiny").iterdir() if path.is_dir())
+    assert folders == ["a_s1", "a_s2", "b_s1", "b_s2"]
+    for name in folders:
+        summary = json.loads((runs / "tiny" / name / "summary.json").read_text())
+        assert summary["step"] == 300 and summary["interrupted"] is False
+    # the killed trial went on from its resume file, not from the start
+    log = (runs / "tiny" / "b_s2" / "sweep.log").read_text()
+    assert "== exit -9" in log and "== attempt 2" in log
+    assert "--resume " + str(runs / "tiny" / "b_s2") in log.split("== attempt 2")[1]
+
+    with open(runs / "tiny" / "tiny_evaluations.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert list(table[0])[:4] == ["sweep", "variant", "seed", "step"]
+    assert {"mean_turns_completed", "laps", "crashes", "mean_speed"} <= set(table[0])
+    # evaluations at steps 200 and 300 (learning starts at 100) of each of the 4 trials
+    assert sorted((row["variant"], row["seed"], row["step"]) for row in table) == [
+        (v, s, step) for v in "ab" for s in "12" for step in ("200", "300")]
+    assert all(row["sweep"] == "tiny" for row in table)
+    assert (runs / "tiny" / "tiny.png").stat().st_size > 0
+    # the summary: variant a's mean crashes at its last evaluation, over both seeds
+    last = {s: [row for row in table if row["variant"] == "a" and row["seed"] == s][-1]
+            for s in "12"}
+    crashes = [float(last[s]["crashes"]) for s in "12"]
+    line = next(line for line in out.splitlines() if line.startswith("a "))
+    assert f"{sum(crashes) / 2:.3g} ({min(crashes):.3g}-{max(crashes):.3g})" in line
+
+    # again: every trial is finished, so nothing reaches Ray and no run file changes
+    before = {path: stamp for path, stamp in snapshot(runs / "tiny").items()
+              if path.parent != runs / "tiny"}
+
+    def no_work(*_args, **_kwargs):
+        raise AssertionError("the second invocation started trials")
+
+    monkeypatch.setattr(sweep, "run_on_ray", no_work)
+    assert sweep.main([spec, "--runs-dir", str(runs)]) == 0
+    assert "4 trials: 4 finished, 0 to run" in capsys.readouterr().out
+    after = {path: stamp for path, stamp in snapshot(runs / "tiny").items()
+             if path.parent != runs / "tiny"}
+    assert after == before
+
+
+BAD = {
+    "unknown flag": (TINY.replace('b = "--learning-rate 1e-3"', 'b = "--lerning-rate 1e-3"'),
+                     "variant 'b': unrecognized arguments: --lerning-rate 1e-3"),
+    "bad value": (TINY.replace('b = "--learning-rate 1e-3"', 'b = "--obs-size 10"'),
+                  "variant 'b': --obs-size must be >= 36"),
+    "missing seeds": (TINY.replace("seeds = [1, 2]\n", ""), "'seeds' must be a list"),
+    "seed twice": (TINY.replace("seeds = [1, 2]", "seeds = [1, 1]"), "a seed is listed twice"),
+    "duplicate variant": (TINY.replace('a = ""', 'a = ""\na = "--no-double"'),
+                          "not valid TOML (Cannot overwrite a value"),
+    "unknown key": (TINY.replace("seeds =", "threads = 2\nseeds ="), "unknown key 'threads'"),
+    "set by the sweep": (TINY.replace('a = ""', 'a = "--seed 5"'),
+                         "variant 'a': --seed is set by the sweep"),
+    "figure of no variant": (TINY.replace('B = "b"', 'B = "c"'), "figure 1: no variant 'c'"),
+}
+
+
+@pytest.mark.parametrize("case", BAD)
+def test_a_bad_sweep_file_is_one_line_and_exit_2_before_any_trial(case, tmp_path, capsys,
+                                                                   monkeypatch):
+    text, message = BAD[case]
+    monkeypatch.setattr(sweep, "run_on_ray", lambda *_, **__: pytest.fail("a trial was started"))
+    assert sweep.main([write(tmp_path, "bad.toml", text), "--runs-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("sweep.py: error: ")
+    assert message in err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_a_run_folder_of_other_settings_is_refused(tmp_path, capsys):
+    spec = write(tmp_path, "tiny.toml", TINY)
+    folder = tmp_path / "tiny" / "b_s1"
+    folder.mkdir(parents=True)
+    trial = sweep.load_sweep(spec, str(tmp_path)).trials[2]
+    (folder / "config.json").write_text(json.dumps({**trial.settings, "learning_rate": 1e-4}))
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
+    assert "was run with --learning-rate 0.0001, the sweep asks 0.001" in capsys.readouterr().err
+
+
+def test_next_step_after_an_attempt():
+    assert sweep.next_step(0, True, True, 1, 3) == "done"
+    assert sweep.next_step(-9, True, True, 4, 3) == "done"  # killed after it wrote summary.json
+    assert sweep.next_step(2, False, True, 1, 3) == "failed"  # bad input fails again
+    assert sweep.next_step(130, False, True, 1, 3) == "resume"
+    assert sweep.next_step(0, False, True, 1, 3) == "resume"  # interrupted, older trainer
+    assert sweep.next_step(-9, False, False, 1, 3) == "restart"
+    assert sweep.next_step(None, False, True, 3, 3) == "resume"  # Ray lost the worker
+    assert sweep.next_step(1, False, True, 4, 3) == "failed"  # 1 + 3 attempts used
+
+
+def test_finished_needs_an_uninterrupted_summary_at_the_total(tmp_path):
+    def summary(**fields):
+        (tmp_path / "summary.json").write_text(json.dumps(fields))
+        return sweep.finished(str(tmp_path), 300)
+
+    assert not sweep.finished(str(tmp_path), 300)
+    assert summary(step=300, interrupted=False)
+    assert not summary(step=300, interrupted=True)
+    assert not summary(step=299, interrupted=False)
+    (tmp_path / "summary.json").write_text('{"step": 30')
+    assert not sweep.finished(str(tmp_path), 300)
+
+
+def test_trainer_command_resumes_from_either_resume_file(tmp_path):
+    flags = ["--seed", "1"]
+    start = sweep.trainer_command(str(tmp_path), flags, 2, "cpu")
+    assert start[2:] == ["--seed", "1", "--threads", "2", "--device", "cpu"]
+    (tmp_path / "resume.state").write_bytes(b"")
+    resume = sweep.trainer_command(str(tmp_path), flags, 2, "cuda")
+    assert resume[2:] == ["--resume", str(tmp_path), "--threads", "2", "--device", "cuda"]
+    (tmp_path / "resume.pt").write_bytes(b"")
+    assert sweep.resume_file(str(tmp_path)) == str(tmp_path / "resume.pt")
+
+
+def test_latest_row_skips_nothing_and_refuses_a_half_written_line(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text("step,steps_per_second\n" + "".join(f"{i},{i / 2}\n" for i in range(2000)))
+    assert sweep.latest_row(str(path)) == {"step": "1999", "steps_per_second": "999.5"}
+    path.write_text("step,steps_per_second\n10,5.0\n20")
+    assert sweep.latest_row(str(path)) is None
+    assert sweep.latest_row(str(tmp_path / "none.csv")) is None
