@@ -35,6 +35,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 try:
@@ -61,6 +62,7 @@ NOT_COMPARED = ("runs_dir", "resume", "device", "threads", "checkpoint_every", "
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 RESUME_FILES = ("resume.pt", "resume.state")  # the trainer's newer name first
 LOG = "sweep.log"  # in each run folder: every attempt's command and the trainer's output
+STOP = "sweep.stop"  # written by a sweep being stopped: its running trials save and end
 
 
 class SweepError(ValueError):
@@ -294,16 +296,40 @@ def next_step(code, done, resumable, attempts, retries):
     return "resume" if resumable else "restart"
 
 
-def die_with_parent():
-    """Popen's preexec_fn on Linux: the trainer gets SIGTERM when the Ray worker that started it
-    dies, so a killed sweep leaves no trainer writing to the run folder."""
-    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+def trainer_signals():
+    """Popen's preexec_fn: the trainer takes SIGINT and SIGTERM (a Ray worker blocks them, and a
+    child inherits that), and on Linux gets SIGTERM when the worker that started it dies, so a
+    killed sweep leaves no trainer writing to the run folder."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, signal.SIG_DFL)
+    if sys.platform == "linux":
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
 
 
-def run_attempt(folder, flags, threads, device, attempt):
+def stop_requested(folder, session):
+    """Whether this sweep (`session`) asked the trial in `folder` to stop; the stop file of an
+    earlier sweep, one that was killed before it could clean up, is removed."""
+    path = os.path.join(folder, STOP)
+    try:
+        with open(path) as f:
+            mine = f.read() == session
+    except FileNotFoundError:
+        return False
+    if not mine:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)
+    return mine
+
+
+def run_attempt(folder, flags, threads, device, attempt, session):
     """One attempt at a trial (a Ray task): start or resume the trainer, append its output to
-    the run folder's sweep.log, return its exit code (negative: the signal that ended it). A Ray cancel (the sweep is stopped) passes SIGINT on: the trainer saves first."""
+    the run folder's sweep.log, return its exit code (negative: the signal that ended it; None:
+    the sweep stopped before it started). When the sweep stops it writes the folder's stop
+    file; the trainer then gets SIGINT, saves and ends."""
     os.makedirs(folder, exist_ok=True)
+    if stop_requested(folder, session):
+        return None
     command = trainer_command(folder, flags, threads, device)
     with open(os.path.join(folder, LOG), "a") as log:
         log.write(f"== attempt {attempt}, {socket.gethostname()}, {time.strftime('%F %T')}: "
@@ -312,16 +338,14 @@ def run_attempt(folder, flags, threads, device, attempt):
         start = time.perf_counter()
         trainer = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                    stdin=subprocess.DEVNULL, cwd=ROOT,
-                                   preexec_fn=die_with_parent if sys.platform == "linux" else None)
-        try:
-            trainer.wait()
-        except KeyboardInterrupt:  # ray.cancel: the sweep is being stopped
-            trainer.send_signal(signal.SIGINT)
-            trainer.wait()
-            raise
-        finally:
-            seconds = time.perf_counter() - start
-            log.write(f"== exit {trainer.returncode} after {seconds:.1f} s\n")
+                                   preexec_fn=trainer_signals)
+        while trainer.poll() is None:
+            if stop_requested(folder, session):
+                trainer.send_signal(signal.SIGINT)
+                trainer.wait()
+                log.write("== stopped by the sweep\n")
+            time.sleep(1)
+        log.write(f"== exit {trainer.returncode} after {time.perf_counter() - start:.1f} s\n")
     return trainer.returncode
 
 
@@ -393,9 +417,68 @@ class Progress:
                 f"{len(active) - running} starting or waiting, {self.failed} failed; {eta}")
 
 
+class Scheduler:
+    """The trials' Ray tasks: one attempt each, the next one submitted when an attempt ends
+    unfinished, until each trial is done or failed."""
+
+    def __init__(self, ray, retries, progress, say):
+        self.ray, self.retries, self.progress, self.say = ray, retries, progress, say
+        self.has_gpu = ray.cluster_resources().get("GPU", 0) > 0
+        self.session = f"{socket.gethostname()} {os.getpid()} {time.time()}"
+        self.task = ray.remote(run_attempt)
+        self.attempts, self.running, self.failed = {}, {}, {}
+
+    def submit(self, trial):
+        self.attempts[trial] = self.attempts.get(trial, 0) + 1
+        gpus = trial.gpus if self.has_gpu else 0
+        options = self.task.options(num_cpus=trial.threads, num_gpus=gpus, max_retries=0,
+                                    name=trial.name)
+        ref = options.remote(trial.folder, trial.flags, trial.threads, "cuda" if gpus else "cpu",
+                             self.attempts[trial], self.session)
+        self.running[ref] = trial
+        self.progress.watch(trial)
+
+    def settle(self, ref):
+        """Take an ended attempt: the trial is done, failed, or has its next attempt submitted."""
+        trial = self.running.pop(ref)
+        try:
+            code = self.ray.get(ref)
+            ending = f"exit {code}"
+        except self.ray.exceptions.RayError as error:  # the worker or its node died
+            code, ending = None, str(error).strip().splitlines()[0]
+        attempts = self.attempts[trial]
+        step = next_step(code, finished(trial.folder, trial.settings["total_steps"]),
+                         resume_file(trial.folder) is not None, attempts, self.retries)
+        if step == "done":
+            self.progress.done += 1
+            self.say(f"{trial.name} finished")
+        elif step == "failed":
+            self.progress.failed += 1
+            self.failed[trial] = f"{ending} in attempt {attempts}: {last_words(trial.folder)}"
+            self.say(f"{trial.name} FAILED, {self.failed[trial]}")
+        else:
+            self.say(f"{trial.name} attempt {attempts} ended ({ending}): {step} "
+                     f"(attempt {attempts + 1} of {self.retries + 1})")
+            self.submit(trial)
+
+    def stop(self):
+        """Every unfinished trial saves and ends: the running ones get SIGINT, the waiting ones
+        do not start."""
+        self.say(f"stopping: the {len(self.running)} unfinished trials save their state")
+        for trial in self.running.values():
+            os.makedirs(trial.folder, exist_ok=True)
+            with open(os.path.join(trial.folder, STOP), "w") as f:
+                f.write(self.session)
+        self.ray.wait(list(self.running), num_returns=len(self.running), timeout=900)
+        for trial in self.running.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(trial.folder, STOP))
+
+
 def run_on_ray(trials, total, address, retries, progress_every, say=print):
     """Run the trials to the end on Ray (local unless `address`); return {trial: reason} of those
-    that failed. Ctrl-C or SIGTERM: every running trial saves, then KeyboardInterrupt."""
+    that failed, or None if SIGINT (Ctrl-C) or SIGTERM stopped the sweep: then every running
+    trial saved its state first."""
     import ray
 
     if not ray.is_initialized():
@@ -403,55 +486,31 @@ def run_on_ray(trials, total, address, retries, progress_every, say=print):
                  logging_level="warning")
     if __name__ != "__main__":  # workers cannot import this module by name: send its code
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    has_gpu = ray.cluster_resources().get("GPU", 0) > 0
-    if not has_gpu and any(trial.gpus for trial in trials):
+    scheduler = Scheduler(ray, retries, Progress(total, total - len(trials)), say)
+    if not scheduler.has_gpu and any(trial.gpus for trial in trials):
         say("no GPU in the Ray cluster: the trials run on CPU")
-    task = ray.remote(run_attempt)
-    attempts, running, failed = {}, {}, {}
-    progress = Progress(total, total - len(trials))
-
-    def submit(trial):
-        attempts[trial] = attempts.get(trial, 0) + 1
-        gpus = trial.gpus if has_gpu else 0
-        ref = task.options(num_cpus=trial.threads, num_gpus=gpus, max_retries=0,
-                           name=trial.name).remote(trial.folder, trial.flags, trial.threads,
-                                                   "cuda" if gpus else "cpu", attempts[trial])
-        running[ref] = trial
-        progress.watch(trial)
-
-    for trial in sorted(trials, key=lambda trial: -trial.settings["total_steps"]):
-        submit(trial)  # the longest first: the last trials to end are short ones
+    stop, previous = [], {}
+    if threading.current_thread() is threading.main_thread():
+        for number in (signal.SIGINT, signal.SIGTERM):
+            previous[number] = signal.signal(number, lambda *_: stop.append(True))
     try:
-        while running:
-            ready, _ = ray.wait(list(running), num_returns=1, timeout=progress_every)
+        for trial in sorted(trials, key=lambda trial: -trial.settings["total_steps"]):
+            scheduler.submit(trial)  # the longest first: the last trials to end are short ones
+        next_report = time.monotonic() + progress_every
+        while scheduler.running and not stop:
+            ready, _ = ray.wait(list(scheduler.running), num_returns=1, timeout=1)
             for ref in ready:
-                trial = running.pop(ref)
-                try:
-                    code = ray.get(ref)
-                    ending = f"exit {code}"
-                except ray.exceptions.RayError as error:
-                    code, ending = None, str(error).strip().splitlines()[0]
-                step = next_step(code, finished(trial.folder, trial.settings["total_steps"]),
-                                 resume_file(trial.folder) is not None, attempts[trial], retries)
-                if step == "done":
-                    progress.done += 1
-                    say(f"{trial.name} finished")
-                elif step == "failed":
-                    progress.failed += 1
-                    failed[trial] = f"{ending} in attempt {attempts[trial]}: {last_words(trial.folder)}"
-                    say(f"{trial.name} FAILED, {failed[trial]}")
-                else:
-                    say(f"{trial.name} attempt {attempts[trial]} ended ({ending}): {step} "
-                        f"(attempt {attempts[trial] + 1} of {retries + 1})")
-                    submit(trial)
-            say(progress.line(list(running.values())))
-    except KeyboardInterrupt:
-        say(f"stopping: {len(running)} trials save their state")
-        for ref in running:
-            ray.cancel(ref)
-        ray.wait(list(running), num_returns=len(running), timeout=300)
-        raise
-    return failed
+                scheduler.settle(ref)
+            if ready or time.monotonic() >= next_report:
+                say(scheduler.progress.line(list(scheduler.running.values())))
+                next_report = time.monotonic() + progress_every
+        if stop:
+            scheduler.stop()
+            return None
+        return scheduler.failed
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,14 +626,6 @@ def collect(sweeps, out_dir, say=print):
 # ---------------------------------------------------------------------------------------------
 
 
-def stop_on_sigterm():
-    """SIGTERM (a cluster scheduler, `kill`) stops the sweep as Ctrl-C does."""
-    def interrupt(*_):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, interrupt)
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweeps", nargs="+", metavar="SWEEP.toml", help="sweep files")
@@ -615,11 +666,9 @@ def main(argv=None):
         return 0
     failed = {}
     if todo:
-        stop_on_sigterm()
-        try:
-            failed = run_on_ray(todo, len(trials), args.address, args.retries,
-                                args.progress_every, say=lambda text: print(text, flush=True))
-        except KeyboardInterrupt:
+        failed = run_on_ray(todo, len(trials), args.address, args.retries, args.progress_every,
+                            say=lambda text: print(text, flush=True))
+        if failed is None:
             print("stopped; the same command continues the sweep", flush=True)
             return 130
     collect(sweeps, args.out, say=lambda text: print(text, flush=True))
