@@ -344,7 +344,8 @@ def run_attempt(folder, flags, threads, device, attempt, session):
                 trainer.send_signal(signal.SIGINT)
                 trainer.wait()
                 log.write("== stopped by the sweep\n")
-            time.sleep(1)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                trainer.wait(timeout=1)
         log.write(f"== exit {trainer.returncode} after {time.perf_counter() - start:.1f} s\n")
     return trainer.returncode
 
@@ -426,7 +427,7 @@ class Scheduler:
         self.has_gpu = ray.cluster_resources().get("GPU", 0) > 0
         self.session = f"{socket.gethostname()} {os.getpid()} {time.time()}"
         self.task = ray.remote(run_attempt)
-        self.attempts, self.running, self.failed = {}, {}, {}
+        self.attempts, self.running, self.failed, self.submitted = {}, {}, {}, {}
 
     def submit(self, trial):
         self.attempts[trial] = self.attempts.get(trial, 0) + 1
@@ -436,6 +437,7 @@ class Scheduler:
         ref = options.remote(trial.folder, trial.flags, trial.threads, "cuda" if gpus else "cpu",
                              self.attempts[trial], self.session)
         self.running[ref] = trial
+        self.submitted[trial] = time.monotonic()
         self.progress.watch(trial)
 
     def settle(self, ref):
@@ -451,7 +453,8 @@ class Scheduler:
                          resume_file(trial.folder) is not None, attempts, self.retries)
         if step == "done":
             self.progress.done += 1
-            self.say(f"{trial.name} finished")
+            self.say(f"{trial.name} finished ({time.monotonic() - self.submitted[trial]:.1f} s "
+                     f"since its last attempt was submitted)")
         elif step == "failed":
             self.progress.failed += 1
             self.failed[trial] = f"{ending} in attempt {attempts}: {last_words(trial.folder)}"
@@ -482,8 +485,11 @@ def run_on_ray(trials, total, address, retries, progress_every, say=print):
     import ray
 
     if not ray.is_initialized():
+        # Ray starts its workers at nice 15, and a trainer inherits it: beside other work on
+        # this machine it would get a fraction of a core. A cluster keeps what `ray start` chose.
+        local = {} if address else {"_system_config": {"worker_niceness": 0}}
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 logging_level="warning")
+                 logging_level="warning", **local)
     if __name__ != "__main__":  # workers cannot import this module by name: send its code
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     scheduler = Scheduler(ray, retries, Progress(total, total - len(trials)), say)
@@ -599,7 +605,9 @@ def draw_figure(sweep, figure, out_dir, done):
             plot_runs.main(argv)
     except ImportError as error:
         return f"{out} not drawn: {error} (figures need the `plots` extra)"
-    except (SystemExit, ValueError) as error:  # argparse's error() exits; print(error) above it
+    except SystemExit:  # the script's own argparse error, printed above
+        return f"{out} not drawn"
+    except ValueError as error:
         return f"{out} not drawn: {error}"
     return None
 

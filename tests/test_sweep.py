@@ -37,7 +37,8 @@ groups = { A = "a", B = "b" }
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning",
+             _system_config={"worker_niceness": 0})  # as the sweep starts its own
     yield
     ray.shutdown()
 
@@ -215,3 +216,13 @@ def test_latest_row_skips_nothing_and_refuses_a_half_written_line(tmp_path):
     path.write_text("step,steps_per_second\n10,5.0\n20")
     assert sweep.latest_row(str(path)) is None
     assert sweep.latest_row(str(tmp_path / "none.csv")) is None
+
+
+def test_a_stop_file_stops_only_the_sweep_that_wrote_it(tmp_path):
+    stop = tmp_path / "sweep.stop"
+    stop.write_text("a sweep that was killed")
+    assert not sweep.stop_requested(str(tmp_path), "this sweep")
+    assert not stop.exists()
+    stop.write_text("this sweep")
+    assert sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, "this sweep") is None
+    assert not (tmp_path / "sweep.log").exists()  # no trainer was started
