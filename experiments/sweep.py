@@ -184,7 +184,9 @@ def load_sweep(path, runs_dir):
         raise SweepError(f"{path}: [resources] gpus must be a number >= 0, got {gpus!r}")
     evaluation = spec.get("evaluation", {})
     check_keys(evaluation, EVALUATION_KEYS, f"{path} [evaluation]")
-    columns = tuple(evaluation.get("columns", SUMMARY_COLUMNS))
+    columns = evaluation.get("columns", SUMMARY_COLUMNS)
+    if not isinstance(columns, (list, tuple)):
+        raise SweepError(f"{path}: [evaluation] columns must be a list, got {columns!r}")
     for column in columns:
         if column not in dqn_racer.EVALUATIONS:
             raise SweepError(f"{path}: [evaluation] column {column!r} is not one of the "
@@ -219,7 +221,7 @@ def load_sweep(path, runs_dir):
         raise SweepError(f"{path}: figures must be [[figures]] tables")
     for index, figure in enumerate(figures):
         check_figure(figure, variants, f"{path}: figure {index + 1}")
-    return Sweep(name, runs_folder, trials, columns, figures)
+    return Sweep(name, runs_folder, trials, tuple(columns), figures)
 
 
 def differences(settings, saved):
@@ -668,9 +670,9 @@ def main(argv=None):
         for trial in trials:
             state = ("finished" if trial not in todo else
                      "resumes" if resume_file(trial.folder) else "starts")
-            device = "cuda" if trial.gpus else "cpu"
-            print(f"{trial.name} {state}: "
-                  f"{shlex.join(trainer_command(trial.folder, trial.flags, trial.threads, device))}")
+            command = trainer_command(trial.folder, trial.flags, trial.threads,
+                                      "cuda" if trial.gpus else "cpu")
+            print(f"{trial.name} {state}: {shlex.join(command)}")
         return 0
     failed = {}
     if todo:

@@ -17,7 +17,8 @@ import sweep  # noqa: E402
 
 TINY = """\
 seeds = [1, 2]
-flags = "--total-steps 300 --learning-starts 100 --replay-size 1000 --obs-size 36 --checkpoint-every 100"
+flags = '''--total-steps 300 --learning-starts 100 --replay-size 1000 --obs-size 36
+           --checkpoint-every 100'''
 
 [variants]
 a = ""
@@ -59,7 +60,8 @@ def trainer_pids(marker):
                 words = f.read().decode().split("\0")
         except (OSError, ValueError):
             continue
-        if any(marker in word for word in words) and "b_s2" in words and "dqn_racer.py" in " ".join(words):
+        if (any(marker in word for word in words) and "b_s2" in words
+                and any(word.endswith("dqn_racer.py") for word in words)):
             pids.append(int(entry))
     return pids
 
