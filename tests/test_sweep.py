@@ -1,6 +1,7 @@
 """experiments/sweep.py: a tiny sweep on a local Ray instance runs, survives a killed trial,
 does no work the second time; bad sweep files stop it before anything starts."""
 import csv
+import importlib.util
 import json
 import os
 import pathlib
@@ -115,7 +116,10 @@ def test_tiny_sweep_survives_a_killed_trial_and_then_does_no_work(tmp_path, loca
     assert sorted((row["variant"], row["seed"], row["step"]) for row in table) == [
         (v, s, step) for v in "ab" for s in "12" for step in ("200", "300")]
     assert all(row["sweep"] == "tiny" for row in table)
-    assert (runs / "tiny" / "tiny.png").stat().st_size > 0
+    if importlib.util.find_spec("matplotlib"):
+        assert (runs / "tiny" / "tiny.png").stat().st_size > 0
+    else:
+        assert "tiny.png not drawn: No module named 'matplotlib'" in out
     # the summary: variant a's mean crashes at its last evaluation, over both seeds
     last = {s: [row for row in table if row["variant"] == "a" and row["seed"] == s][-1]
             for s in "12"}
@@ -136,6 +140,28 @@ def test_tiny_sweep_survives_a_killed_trial_and_then_does_no_work(tmp_path, loca
     after = {path: stamp for path, stamp in snapshot(runs / "tiny").items()
              if path.parent != runs / "tiny"}
     assert after == before
+
+
+FAILING_TRAINER = """\
+import sys
+print("boom: the disk is full")
+sys.exit(2 if sys.argv[sys.argv.index("--run-name") + 1].startswith("bad_input") else 3)
+"""
+
+
+def test_failed_trials_are_retried_a_bounded_number_of_times_and_reported(tmp_path, local_ray,
+                                                                          capsys, monkeypatch):
+    monkeypatch.setattr(sweep, "TRAINER", write(tmp_path, "trainer.py", FAILING_TRAINER))
+    spec = write(tmp_path, "fails.toml", 'seeds = [1]\n[variants]\ncrash = ""\n'
+                 'bad_input = "--no-double"\n')
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--retries", "1"]) == 1
+    out = capsys.readouterr().out
+    assert "failed: fails/crash_s1: exit 3 in attempt 2: boom: the disk is full" in out
+    assert "failed: fails/bad_input_s1: exit 2 in attempt 1: boom: the disk is full" in out
+    crash_log = (tmp_path / "fails" / "crash_s1" / "sweep.log").read_text()
+    assert crash_log.count("== attempt") == 2  # no resume file: both attempts started afresh
+    assert crash_log.count("--resume") == 0
+    assert (tmp_path / "fails" / "bad_input_s1" / "sweep.log").read_text().count("== attempt") == 1
 
 
 BAD = {
