@@ -47,6 +47,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 import dqn_racer  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 
 TRAINER = str(ROOT / "dqn_racer.py")
 SWEEP_KEYS = {"description", "runs", "seeds", "flags", "variants", "resources", "evaluation",
@@ -114,7 +115,7 @@ def flag_list(value, where):
 def trainer_settings(flags, where):
     """(the flags given, the trainer's settings they give: a dict of dqn_racer.Args), checked by
     the trainer's own parser and validate(); SweepError naming the first problem."""
-    parser = dqn_racer.build_parser()
+    parser = plumbing.build_parser(dqn_racer.Args)
 
     def refuse(message):
         raise SweepError(f"{where}: {message}")
@@ -123,7 +124,7 @@ def trainer_settings(flags, where):
     given = vars(parser.parse_args(flags))
     try:
         args = dqn_racer.Args(**given)
-        dqn_racer.validate(args)
+        plumbing.validate(args)
     except ValueError as error:
         raise SweepError(f"{where}: {error}") from None
     return given, dataclasses.asdict(args)
@@ -188,9 +189,9 @@ def load_sweep(path, runs_dir):
     if not isinstance(columns, (list, tuple)):
         raise SweepError(f"{path}: [evaluation] columns must be a list, got {columns!r}")
     for column in columns:
-        if column not in dqn_racer.EVALUATIONS:
+        if column not in plumbing.EVALUATIONS:
             raise SweepError(f"{path}: [evaluation] column {column!r} is not one of the "
-                             f"trainer's evaluations.csv columns {dqn_racer.EVALUATIONS}")
+                             f"trainer's evaluations.csv columns {plumbing.EVALUATIONS}")
     runs = spec.get("runs", name)
     if not isinstance(runs, str) or not NAME.fullmatch(runs):
         raise SweepError(f"{path}: 'runs' must be a folder name, got {runs!r}")
@@ -541,7 +542,7 @@ def write_table(sweep, path):
     rows = [{"sweep": sweep.name, "variant": trial.variant, "seed": trial.seed, **row}
             for trial in sweep.trials for row in read_evaluations(trial)]
     columns = list(dict.fromkeys(key for row in rows for key in row)) or [
-        "sweep", "variant", "seed", *dqn_racer.EVALUATIONS]
+        "sweep", "variant", "seed", *plumbing.EVALUATIONS]
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, columns, restval="")

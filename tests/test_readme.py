@@ -94,8 +94,10 @@ def pip_install_args(line):
 def test_install_command_matches_ci():
     readme_install = [line for line in bash_lines() if line.startswith("pip install")]
     assert len(readme_install) == 1, readme_install
+    # besides the README's install, CI adds the optional extras whose tests skip without them
     ci_installs = [line for line in CI.splitlines()
-                   if re.match(r"python -m pip install", line) and "--upgrade pip" not in line]
+                   if re.match(r"python -m pip install", line) and "--upgrade pip" not in line
+                   and "optional extras" not in line]
     ci_args = set().union(*(pip_install_args(line) for line in ci_installs))
     assert pip_install_args(readme_install[0]) == ci_args, (
         f"README installs {readme_install[0]!r}; .ci/run installs {ci_installs}")
