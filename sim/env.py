@@ -74,6 +74,19 @@ def _check_int(name, value, minimum, allow_none=False):
                          f"{' or None' if allow_none else ''}, got {value!r}")
 
 
+def _check_start_x(value, x_bound):
+    if (not isinstance(value, (int, float, np.floating)) or isinstance(value, bool)
+            or not abs(value) < x_bound):
+        raise ValueError(f"start_x must be a number with |start_x| < x_bound ({x_bound}), "
+                         f"got {value!r}")
+
+
+def _check_start_speed(value):
+    if (not isinstance(value, (int, float, np.floating)) or isinstance(value, bool)
+            or not 0 <= value <= 1):
+        raise ValueError(f"start_speed must be a fraction of max speed in [0, 1], got {value!r}")
+
+
 def _check_start_position(value):
     if isinstance(value, str) and value == "random":
         return
@@ -81,6 +94,19 @@ def _check_start_position(value):
             or not 0 <= value < 1):
         raise ValueError(f"start_position must be 'random' or a fraction of the lap in [0, 1), "
                          f"got {value!r}")
+
+
+RESET_OPTIONS = ("random_start_steps", "start_position", "start_x", "start_speed")
+
+
+def lap_lengths_clock(lap, lap_time, last_lap_time, distance, lap_length, dt=STEP):
+    """The lap counter and clock after one physics update of dt for a start off the start line:
+    a lap is completed each time `distance` (driven since the reset) reaches another whole
+    lap length; like the game's clock, the completing update starts the next lap at 0.
+    Returns (lap, lap_time, last_lap_time)."""
+    if distance >= (lap + 1) * lap_length:
+        return lap + 1, 0.0, lap_time
+    return lap, lap_time + dt, last_lap_time
 
 
 class RacerEnv(gym.Env):
@@ -117,14 +143,19 @@ class RacerEnv(gym.Env):
     Position 0 (the start line), speed 0, x 0, with the throttle held for 5 frames (the page's
     first post), then random_start_steps uniformly random actions from np_random.
     start_position="random" instead starts at the beginning of a segment drawn uniformly from
-    np_random (also at speed 0; for training on every part of the lap, "exploring starts"),
-    and a number in [0, 1) starts at that fraction of the lap. With sprites and traffic,
-    roadside sprites and cars are re-drawn from np_random at every reset.
+    np_random (for training on every part of the lap, "exploring starts"), and a number in
+    [0, 1) starts at that fraction of the lap; start_x sets the lateral position and
+    start_speed the speed (a fraction of max speed) before the 5 frames. If the 5 frames or
+    the random actions end the episode (a crash, |x| > x_bound), reset starts again with fresh
+    draws (up to 100 times, then RuntimeError). With sprites and traffic, roadside sprites and
+    cars are re-drawn from np_random at every reset.
 
     ## Episode End
     Terminated after the frame on which the car hits a car or a roadside sprite or |x| > x_bound
     (the remaining frames of the step are not played). Truncated after max_steps agent steps or
-    max_laps completed laps (both off by default). Standing still is penalised, not terminal.
+    max_laps completed laps (info["lap"] >= max_laps; both off by default; off the start
+    line that is after max_laps lap lengths driven, see Information). Standing still is
+    penalised, not terminal.
 
     ## Information
     `info` (from reset and every step) holds the state after the step's last played frame. Every
@@ -141,15 +172,22 @@ class RacerEnv(gym.Env):
     - lane (int): 0 left, 1 centre, 2 right, -1 when off_road.
     - progress (float, fraction of the lap): the camera's position along the lap, in [0, 1).
     - segment (int): the player's segment, 0 to n_segments - 1.
-    - lap (int): laps completed: start-line crossings with the lap clock running (from the
-      start line, the first crossing only starts the clock).
+    - lap (int): laps completed. From the start line (start position 0, also when "random"
+      draws segment 0): the game's rule, start-line crossings with the lap clock running (the
+      first crossing only starts the clock). From anywhere else: whole lap lengths driven
+      since the reset, int(distance // track.length); crossing the start line counts nothing.
     - lap_time (float, s of game time): time on the current lap, as the HUD shows it (the game
-      starts the clock once the car is past the start line).
+      starts the clock once the car is past the start line; off the line the clock runs from
+      the reset and restarts at each whole lap length).
     - last_lap_time (float, s of game time): the last completed lap, 0.0 before the first.
-      Only from start_position 0 (and random_start_steps 0) is the first lap a whole lap.
-    - turns_completed (int): curve sections passed since the start of the episode.
-    - distance (float, world units): driven this episode; distance / env.unwrapped.track.length
-      is the number of laps driven.
+      From the start line only with random_start_steps 0 is the first lap a whole timed lap
+      (the reset's 5 frames and random actions are on its clock); off the line it includes
+      them too.
+    - turns_completed (int): curve sections passed since the reset (a section counts when the
+      player passes its last segment, so a start inside a curve counts that curve on leaving
+      it; a full lap length from anywhere passes every section of the lap once).
+    - distance (float, world units): driven since the reset (the reset's 5 frames and random
+      actions included); distance / env.unwrapped.track.length is the number of laps driven.
 
     ## Arguments
     - track: "v2" (default, curves only), "v4" (hills and bumps), "straight", "easy" or
@@ -164,7 +202,9 @@ class RacerEnv(gym.Env):
     - x_bound: the terminal |x| (0.8; the road edge is 1).
     - max_steps, max_laps: truncation limits (None: off).
     - random_start_steps: random actions played by reset (0); start_position: 0.0 (the start
-      line), a fraction of the lap in [0, 1), or "random".
+      line), a fraction of the lap in [0, 1), or "random"; start_x: the lateral position at the
+      start, |start_x| < x_bound (0.0); start_speed: the speed at the start, a fraction of max
+      speed in [0, 1] (0.0). See Reset Options.
     - render_mode: None, "rgb_array" (render() returns the render_height x render_width human
       view with the HUD) or "human" (the same view in a pygame window, drawn by every reset and
       step at metadata["render_fps"] steps per second; needs the `play` extra).
@@ -177,13 +217,26 @@ class RacerEnv(gym.Env):
     game runs at its own speed (the browser's 60 frames per second).
 
     ## Reset Options
-    `reset(seed=..., options={"start_position": ..., "random_start_steps": ...})` overrides the
-    constructor's values for that episode only.
+    `reset(seed=..., options={...})` overrides the constructor's values of these keys for that
+    episode only (any other key is a ValueError):
+    - start_position: 0.0 (the start line), a fraction of the lap in [0, 1) (the camera's
+      position, start_position * track.length), or "random" (a segment drawn from np_random).
+    - start_x (float): the player's x at the start, |start_x| < x_bound.
+    - start_speed (float): the speed at the start as a fraction of max speed, in [0, 1].
+    - random_start_steps (int >= 0): uniformly random actions from np_random after the start.
+    The reset then holds the throttle for 5 frames and plays the random actions (see Starting
+    State). Off the start line, info["lap"] counts whole lap lengths driven and max_laps ends
+    the episode once distance >= max_laps * track.length; turns_completed and distance count
+    from the reset (see Information). The same seed, options and actions give the same frames.
+    Example, a diverse evaluation start:
+    `env.reset(seed=200, options={"start_position": "random", "start_x": -0.3,
+    "start_speed": 0.5, "random_start_steps": 10})`.
 
     ## Version History
     - v0: the ids registered in sim/__init__.py. info["lane"] is -1 off the road and
       info["collision"] is "" without a collision (both were None in earlier commits, which
-      vector envs could not stack); info["last_lap_time"] is new.
+      vector envs could not stack); info["last_lap_time"] is new. The reset options start_x and
+      start_speed are new, and off the start line info["lap"] counts whole lap lengths.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"],
@@ -193,7 +246,8 @@ class RacerEnv(gym.Env):
                  obs_mode="rgb", obs_width=84, obs_height=84,
                  action_set="3", reward="R2", reward_fn=None, reward_reduce="mean",
                  x_bound=0.8, max_steps=None, max_laps=None, random_start_steps=0,
-                 start_position=0.0, render_mode=None, render_width=480, render_height=360):
+                 start_position=0.0, start_x=0.0, start_speed=0.0, render_mode=None,
+                 render_width=480, render_height=360):
         if track not in TRACK_NAMES:
             raise ValueError(f"unknown track {track!r}; expected one of {TRACK_NAMES}")
         if obs_mode not in OBS_MODES:
@@ -221,6 +275,8 @@ class RacerEnv(gym.Env):
         _check_int("max_laps", max_laps, minimum=1, allow_none=True)
         _check_int("random_start_steps", random_start_steps, minimum=0)
         _check_start_position(start_position)
+        _check_start_x(start_x, x_bound)
+        _check_start_speed(start_speed)
 
         # the road without sprites, built once; self.track is the road being driven (a copy of
         # it with this episode's sprites when sprites=True)
@@ -241,6 +297,8 @@ class RacerEnv(gym.Env):
         self.max_laps = max_laps
         self.random_start_steps = int(random_start_steps)
         self.start_position = start_position
+        self.start_x = start_x
+        self.start_speed = start_speed
         self.render_mode = render_mode
 
         self.action_space = spaces.Discrete(len(self.action_keys))
@@ -257,21 +315,27 @@ class RacerEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = options or {}
-        random_start_steps = options.get("random_start_steps", self.random_start_steps)
-        _check_int("random_start_steps", random_start_steps, minimum=0)
-        start_position = options.get("start_position", self.start_position)
-        _check_start_position(start_position)
+        unknown = set(options) - set(RESET_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; expected some of "
+                             f"{RESET_OPTIONS}")
+        start = {name: options.get(name, getattr(self, name)) for name in RESET_OPTIONS}
+        _check_int("random_start_steps", start["random_start_steps"], minimum=0)
+        _check_start_position(start["start_position"])
+        _check_start_x(start["start_x"], self.x_bound)
+        _check_start_speed(start["start_speed"])
         if self.sprites:
             self.track = with_sprites(self._layout, self.np_random)
             for renderer in (self._obs_renderer, self._human_renderer):
                 if renderer is not None:  # same road: keep its prepared arrays
                     renderer.set_sprites(self.track)
         for _ in range(100):
-            if self._start_episode(random_start_steps, start_position):
+            if self._start_episode(**start):
                 break
         else:
-            raise RuntimeError(f"random_start_steps={random_start_steps} ended the episode in "
-                               f"100 fresh starts in a row")
+            raise RuntimeError(f"the start ({START_FRAMES} throttle frames, then "
+                               f"random_start_steps={start['random_start_steps']}) ended the "
+                               f"episode in 100 fresh starts in a row: {start}")
         obs, info = self._observation(), self._info(self._telemetry)
         if self.render_mode == "human":
             self._show(info)
@@ -328,20 +392,24 @@ class RacerEnv(gym.Env):
                                   self.metadata["render_fps"])
         self._window.show(self._human_view(), lap_caption(info))
 
-    def _start_episode(self, random_start_steps, start_position):
+    def _start_episode(self, random_start_steps, start_position, start_x, start_speed):
         """Set up a fresh episode; False if the random start ended it."""
         if start_position == "random":
             start_position = self.np_random.integers(self.track.n_segments) / self.track.n_segments
-        self.player = PlayerState(position=start_position * self.track.length)
+        self.player = PlayerState(position=start_position * self.track.length, x=float(start_x),
+                                  speed=float(start_speed) * MAX_SPEED)
+        # off the line the game's start-line lap rule would count a part lap: count lengths
+        self._laps_by_length = start_position != 0
         self.traffic = (make_traffic(self.track, self.np_random, self.n_cars)
                         if self.n_cars else None)
         self.steps = 0
         self._wraps = 0
         self._turns = 0
         self._turns_before_start = self._turns_passed(self._player_segment())
-        for _ in range(START_FRAMES):
-            self._frame(START_KEYS)
-        self._telemetry = self._frame_telemetry("")
+        for _ in range(START_FRAMES):  # at start_speed > 0 these can already end it
+            self._telemetry = self._frame_telemetry(self._frame(START_KEYS))
+            if self._telemetry["collision"] or self._telemetry["off_road"]:
+                return False
         for action in self.np_random.integers(0, self.action_space.n, random_start_steps):
             terminated = self._play(self.action_keys[int(action)], render=False)[2]
             if terminated:
@@ -355,7 +423,12 @@ class RacerEnv(gym.Env):
         half_lap = track.length / 2
         for _ in range(PHYSICS_PER_FRAME):
             previous = player.position
+            if self._laps_by_length:
+                clock = player.lap, player.lap_time, player.last_lap_time
             hit = step(track, player, traffic, keys)
+            if self._laps_by_length:
+                player.lap, player.lap_time, player.last_lap_time = lap_lengths_clock(
+                    *clock, player.distance, track.length)
             if hit and not collision:
                 collision = hit
             if player.position < previous - half_lap:  # crossed the start line

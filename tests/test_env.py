@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
-from sim.env import ACTION_SETS
+from sim.env import ACTION_SETS, lap_lengths_clock
 from sim.render import to_gray
 from sim.rewards import REWARD_ALIASES, REWARDS, in_lane, lane, speed_fraction
 
@@ -185,7 +185,7 @@ def test_random_start_steps():
 def test_start_position():
     """A fraction of the lap puts the camera there; "random" draws a segment from np_random, so the
     same seed gives the same start; turns are counted from the start, not from the line."""
-    env = gym.make("Racer-v0", track="easy")
+    env = gym.make("Racer-v0", track="easy", max_laps=1)
     track = env.unwrapped.track
     _, line = env.reset(seed=3)
     _, half = env.reset(seed=3, options={"start_position": 0.5})
@@ -196,10 +196,18 @@ def test_start_position():
     assert track.sections[1][0] + track.sections[1][1] > track.n_segments / 2
     truncated = terminated = False
     info = half
-    while not (terminated or truncated) and info["lap"] == 0:  # the centring driver, to the line
+    while not (terminated or truncated):  # the centring driver, across the line
+        previous = info
         action = LEFT if info["x"] > 0.1 else RIGHT if info["x"] < -0.1 else FASTER
         _, _, terminated, truncated, info = env.step(action)
-    assert not terminated and info["turns_completed"] == 1
+        if info["progress"] < previous["progress"]:  # crossed the start line
+            assert info["lap"] == 0 and info["turns_completed"] == 1, (
+                "off the line, crossing it completes no lap")
+    # max_laps=1 from mid-lap: one whole lap length, every section of the lap passed once
+    assert truncated and not terminated
+    assert info["lap"] == 1 and info["turns_completed"] == 2
+    assert track.length <= info["distance"] < track.length + 12 * 200, (
+        "truncated on the step that completed the lap length (a step moves at most 12 segments)")
     starts = set()
     for seed in range(5):
         _, first = env.reset(seed=seed, options={"start_position": "random"})
@@ -209,6 +217,94 @@ def test_start_position():
     assert len(starts) == 5  # 5 draws out of 375 segments
     ctor = gym.make("Racer-v0", track="easy", start_position="random")
     assert ctor.reset(seed=4)[1] == env.reset(seed=4, options={"start_position": "random"})[1]
+
+
+def test_start_x_and_start_speed():
+    """start_x and start_speed set the player before the 5 throttle frames (straight road: no
+    drift; 15 updates of ACCEL * dt = 40 each, clamped at max speed)."""
+    env = gym.make("Racer-v0", track="straight")
+    _, info = env.reset(seed=0, options={"start_x": -0.6, "start_speed": 0.5})
+    assert info["x"] == -0.6 and info["lane"] == 0
+    assert info["speed"] == pytest.approx(0.5 * 12000 + 15 * 40)
+    # 15 updates from 6000 units/s, speeding up 40 per update: sum of (6000 + 40 k) / 60, k < 15
+    assert info["distance"] == pytest.approx(sum(6000 + 40 * k for k in range(15)) / 60)
+    _, info = env.reset(seed=0, options={"start_speed": 1.0})
+    assert info["speed"] == 12000 and info["x"] == 0
+    ctor = gym.make("Racer-v0", track="straight", start_x=-0.6, start_speed=0.5)
+    assert ctor.reset(seed=0)[1] == env.reset(
+        seed=0, options={"start_x": -0.6, "start_speed": 0.5})[1]
+
+
+def test_lap_lengths_clock_counts_whole_lap_lengths():
+    dt = 1 / 60
+    assert lap_lengths_clock(0, 2.0, 0.0, 999.0, 1000) == (0, 2.0 + dt, 0.0)
+    assert lap_lengths_clock(0, 2.0, 0.0, 1000.0, 1000) == (1, 0.0, 2.0), (
+        "the update reaching the lap length completes the lap and restarts the clock")
+    assert lap_lengths_clock(1, 0.5, 2.0, 1500.0, 1000) == (1, 0.5 + dt, 2.0)
+    assert lap_lengths_clock(1, 3.0, 2.0, 2000.0, 1000) == (2, 0.0, 3.0)
+
+
+def test_max_laps_off_the_line_is_whole_lap_lengths():
+    """At top speed on the straight track every update moves exactly one segment, so a lap length
+    from mid-lap takes n_segments updates and its lap time is the n_segments - 1 updates before
+    the completing one."""
+    env = gym.make("Racer-v0", track="straight", max_laps=2)
+    n = env.unwrapped.track.n_segments
+    _, info = env.reset(seed=0, options={"start_position": 0.25, "start_speed": 1.0})
+    laps = []
+    truncated = False
+    while not truncated:
+        lap = info["lap"]
+        _, _, terminated, truncated, info = env.step(FASTER)
+        assert not terminated
+        assert info["lap"] == info["distance"] // env.unwrapped.track.length
+        if info["lap"] > lap:
+            laps.append(info["last_lap_time"])
+    # the reset plays 15 updates, each step 12: the first step end at or after update 2n
+    updates = 15 + 12 * -(-(2 * n - 15) // 12)
+    assert info["lap"] == 2 and info["distance"] == 200 * updates, (
+        "truncated at the end of the step in which the second lap length was completed")
+    assert laps == [pytest.approx((n - 1) / 60), pytest.approx((n - 1) / 60)]
+
+
+def test_diverse_starts_are_deterministic():
+    """Same seed, same options and same actions: identical frames and infos, with traffic."""
+    options = {"start_position": "random", "start_x": 0.4, "start_speed": 0.3,
+               "random_start_steps": 3}
+    actions = np.random.default_rng(5).integers(0, 9, 30)
+
+    def frames(env, seed, options):
+        obs, info = env.reset(seed=seed, options=options)
+        out = [(obs, info)]
+        for action in actions:
+            obs, reward, terminated, truncated, info = env.step(int(action))
+            out.append((obs, reward, terminated, truncated, info))
+            if terminated or truncated:
+                break
+        return out
+
+    env = gym.make("RacerTraffic-v0", action_set="9")
+    a, b = frames(env, 11, options), frames(gym.make("RacerTraffic-v0", action_set="9"), 11,
+                                            options)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
+    moved = frames(env, 11, {**options, "start_x": -0.4})
+    assert moved[0][1]["x"] != a[0][1]["x"] and not np.array_equal(moved[0][0], a[0][0])
+
+
+@pytest.mark.parametrize("option, value", [
+    ("start_x", 0.8), ("start_x", -1.0), ("start_x", "left"), ("start_x", True),
+    ("start_speed", -0.1), ("start_speed", 1.5), ("start_speed", None),
+    ("start_speeds", 0.5)])
+def test_bad_start_x_and_speed_raise_value_error(option, value):
+    env = sim.RacerEnv()
+    with pytest.raises(ValueError, match=option):
+        env.reset(seed=0, options={option: value})
+    if option != "start_speeds":
+        with pytest.raises(ValueError, match=option):
+            sim.RacerEnv(**{option: value})
 
 
 @pytest.mark.parametrize("value", [1.0, -0.1, "middle", True, None])
