@@ -1,10 +1,8 @@
 """DQN Racer: a Deep Q-Network learns to drive a pseudo-3D racing car from pixels.
 
-In the order of the Methods of "Deep Reinforcement Learning for Simulated Autonomous Vehicle
-Control" (Yu, Palefsky-Smith, Bedi; CS231n): settings, the Nature CNN (Figure 1), replay, the
-targets and losses (eqs. 1-6), prioritized replay, the learning step, the epsilon-greedy loop,
-greedy evaluation. Search for "(4)" to find eq. (4). Files, logs, resume and the command line
-are plumbing, in trainer_plumbing.py.
+In the order of the Methods of Yu, Palefsky-Smith, Bedi (CS231n): settings, the Nature CNN, the
+replay, targets and losses (eqs. 1-6), prioritized replay, the learning step, the loop, greedy
+evaluation; search "(4)" for eq. (4). The plumbing (files, logs, resume) is trainer_plumbing.py.
 
     python dqn_racer.py                                   # train with the default settings
     python dqn_racer.py --help                            # every option of the paper is a flag
@@ -15,6 +13,7 @@ are plumbing, in trainer_plumbing.py.
 import collections
 import copy
 import dataclasses
+import functools
 import sys
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -109,6 +108,8 @@ class Args:
     # evaluation
     eval: str = arg("", "evaluate this checkpoint instead of training")
     episodes: int = arg(10, "evaluation episodes", above=0)
+    eval_starts: str = arg("line", "evaluation starts at the line (the paper's test) or diverse: "
+                           "anywhere on the lap, off centre, at speed", ["line", "diverse"])
     eval_laps: int = arg(2, "an evaluation episode ends at a crash or after this many laps",
                          above=0)
     random_start_steps: int = arg(10, "random actions before the agent drives (the paper's "
@@ -265,22 +266,16 @@ class FrameStack:
 # error (6), on batched tensors. `terminated` is 1.0 where the episode really ended (a crash);
 # a time limit (truncated) is NOT terminal: s' still has a value. Hence (1 - terminated).
 def q_learning_target(rewards, terminated, gamma, next_q_target):
-    """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a').
-
-    next_q_target: (B, A) target-network values Q^(s', .). Eq. (1) is the same with the online
-    net in place of the target net Q^.
-    """
+    """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a'), with
+    next_q_target (B, A) the target net's Q^(s', .). Eq. (1) uses the online net instead."""
     # Exercise 1 (eq. 3): the DQN target
     return rewards + gamma * (1.0 - terminated) * next_q_target.max(dim=1).values
 
 
 def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
     """Double DQN target of eq. (4): y = r + gamma (1 - terminated) Q^(s', argmax_a Q(s', a)).
-
     The ONLINE net selects the action on s' (next_q_online), the TARGET net evaluates it
-    (next_q_target); separating selection from evaluation reduces the overestimation of max.
-    Ties in the argmax go to the lowest action index (torch.argmax).
-    """
+    (next_q_target): separating them reduces max's overestimation. Ties: the lowest index."""
     # Exercise 3 (eq. 4): the Double DQN target
     best_next_action = next_q_online.argmax(dim=1, keepdim=True)
     next_value = next_q_target.gather(1, best_next_action).squeeze(1)
@@ -288,11 +283,8 @@ def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
 
 
 def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_target):
-    """The original project's "double DQN" (original_game.md B7, B16.1), for the bug lab.
-
-    Like eq. (4) but the online net's argmax is taken on the CURRENT state s (q_online_s), not on
-    s'. It trains without any error message and simply learns worse values.
-    """
+    """The original project's "double DQN" (original_game.md B7, B16.1), for the bug lab: like
+    eq. (4) but the online argmax is taken on the CURRENT state s (q_online_s), not on s'."""
     wrong_action = q_online_s.argmax(dim=1, keepdim=True)
     next_value = next_q_target.gather(1, wrong_action).squeeze(1)
     return rewards + gamma * (1.0 - terminated) * next_value
@@ -316,12 +308,9 @@ def huber_loss(delta, weights=None):
 
 
 def paper_loss(delta, weights=None):
-    """The paper's loss, eq. (5): min(|x|, x^2); batch mean.
-
-    The original project called it "Huber", but it has no factor 1/2: it equals x^2 for |x| < 1
-    and |x| beyond, so its gradient 2x reaches 2 just below |x| = 1 and jumps down to 1 above it
-    (original_game.md B7). Kept for comparison; `weights` as in huber_loss.
-    """
+    """The paper's loss, eq. (5): min(|x|, x^2); batch mean; `weights` as in huber_loss. The
+    original called it "Huber", but it has no 1/2: its gradient 2x reaches 2 just below |x| = 1
+    and jumps down to 1 above it (original_game.md B7)."""
     # Exercise 6 (eq. 5): the paper's loss
     per_sample = torch.minimum(delta.abs(), delta * delta)
     return (per_sample if weights is None else per_sample * weights).mean()
@@ -329,10 +318,7 @@ def paper_loss(delta, weights=None):
 
 def linear_epsilon(step, start, end, decay_steps):
     """Exploration rate: linear from `start` at step 0 to `end` at `decay_steps`, then constant.
-
-    The original agent forgot to clamp it (original_game.md B16.3): epsilon went below 0.1, and
-    below 0 after ~555k steps.
-    """
+    The original agent did not clamp it (original_game.md B16.3): below 0 after ~555k steps."""
     # Exercise 9: the epsilon schedule
     return end + (start - end) * max(0.0, 1.0 - step / decay_steps)
 
@@ -559,8 +545,8 @@ def train(args):
                 state.episode += 1
                 state.start_episode()
             if learning and state.step % args.eval_every == 0:
-                run.log_evaluation(state, lambda gif="": greedy_evaluation(state.q_net, args,
-                                                                           device, gif))
+                run.log_evaluation(state, functools.partial(greedy_evaluation, state.q_net, args,
+                                                            device))
             if state.step % args.checkpoint_every == 0:
                 run.save_checkpoint(state)
             run.progress(state)
@@ -578,25 +564,38 @@ def greedy_policy(q_net, device):
 
 
 def greedy_evaluation(q_net, args, device, gif=""):
-    """During training: drive_episodes with the online net on seeds args.eval_seed...; the totals
-    (with gif: only the first episode, drawn into that file). It uses its own env and seeds and
-    draws from no global RNG, so the run goes on unchanged."""
+    """During training: the paper's test and the diverse one, with the online net on seeds
+    args.eval_seed...; their totals (with gif: the first diverse episode, drawn into that file).
+    Own env and seeds, no global RNG: the run goes on unchanged."""
     eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif=gif,
                                     episodes=1 if gif else args.episodes)
-    return drive_episodes(eval_args, greedy_policy(q_net, device), "training", quiet=True)["total"]
+    return {starts: drive_episodes(dataclasses.replace(eval_args, eval_starts=starts),
+                                   greedy_policy(q_net, device), "training", quiet=True)["total"]
+            for starts in (("diverse",) if gif else ("line", "diverse"))}
+
+
+def evaluation_start(eval_starts, seed):
+    """Reset options of an evaluation episode: the paper's test starts at the line; a diverse
+    start is anywhere on the lap, up to 0.5 off centre, at up to 60% of top speed."""
+    if eval_starts == "line":
+        return {}
+    rng = np.random.default_rng([seed, 1])  # its own draws: the env's seed stays the paper's
+    return {"start_position": float(rng.random()), "start_x": float(rng.uniform(-0.5, 0.5)),
+            "start_speed": float(rng.uniform(0.0, 0.6))}
 
 
 def drive_episodes(args, policy, label, quiet=False):
-    """Drive args.episodes episodes from random starts (args.random_start_steps random actions
-    first) until a crash or args.eval_laps laps; print and return per-episode and total results.
+    """Drive args.episodes episodes from the starts of args.eval_starts and random_start_steps
+    random actions until a crash or args.eval_laps laps; print and return the results.
     policy(state, env) -> (action, Q-values or None) serves the trained agent, its evaluations
     during training and the baselines of experiments/baselines.py; quiet prints nothing."""
     env = make_env(args, render_mode="rgb_array" if args.gif else None, max_laps=args.eval_laps)
     stack = FrameStack(args.history)
     episodes, gif_frames = [], []
     for episode in range(args.episodes):
-        obs, info = env.reset(seed=args.seed + episode,
-                              options={"random_start_steps": args.random_start_steps})
+        obs, info = env.reset(seed=args.seed + episode, options={
+            "random_start_steps": args.random_start_steps,
+            **evaluation_start(args.eval_starts, args.seed + episode)})
         stack.reset(obs)
         speeds, lap_times, terminated, truncated = [], [], False, False
         while not (terminated or truncated):

@@ -753,9 +753,13 @@ def replay_episode(state):
 
 METRICS = ("step", "episode", "episode_reward", "rolling_reward", "mean_q", "loss", "epsilon",
            "turns_completed", "laps", "steps_per_second")
-# evaluations.csv: one row per greedy evaluation during training (the totals of drive_episodes)
-EVALUATIONS = ("step", "mean_turns_completed", "episodes_with_a_lap", "laps", "crashes",
-               "crashes_per_lap", "mean_speed")
+# evaluations.csv: one row per greedy evaluation during training, the totals of drive_episodes:
+# the paper's test (from the line), then the diverse one (diverse_...), which chooses best.pt
+LINE_COLUMNS = ("mean_turns_completed", "episodes_with_a_lap", "laps", "crashes",
+                "crashes_per_lap", "mean_speed")
+DIVERSE_COLUMNS = ("mean_turns_completed", "episodes_with_a_lap", "laps_driven",
+                   "crashes_per_lap", "mean_speed")
+EVALUATIONS = ("step", *LINE_COLUMNS, *(f"diverse_{name}" for name in DIVERSE_COLUMNS))
 
 
 class CsvLog:
@@ -902,17 +906,20 @@ class RunFolder:
                              episode=state.episode, refresh=False)
 
     def log_evaluation(self, state, evaluate):
-        """evaluations.csv's row of a greedy evaluation (evaluate() -> its totals); best.pt keeps
-        the weights that drove furthest (training rewards cannot tell: they come with
-        exploration and random starts). With TensorBoard, the scalars and, for a new best, its
-        first episode as images (best_drive.gif in the run folder)."""
-        total = evaluate()
-        self.evaluations.write([state.step] + [total[name] for name in EVALUATIONS[1:]])
+        """evaluations.csv's row of a greedy evaluation (evaluate() -> the totals of the paper's
+        test and the diverse one); best.pt keeps the weights that drove furthest from diverse
+        starts (training rewards cannot tell: they come with exploration and random starts).
+        With TensorBoard, the scalars and, for a new best, a drive as images (best_drive.gif)."""
+        totals = evaluate()
+        line, diverse = totals["line"], totals["diverse"]
+        row = {**{name: line[name] for name in LINE_COLUMNS},
+               **{f"diverse_{name}": diverse[name] for name in DIVERSE_COLUMNS}}
+        self.evaluations.write([state.step] + [row[name] for name in EVALUATIONS[1:]])
         if self.writer is not None:
             for name in EVALUATIONS[1:]:
-                self.writer.add_scalar(f"eval/{name}", total[name], state.step)
-        if total["mean_turns_completed"] > state.best_score:
-            state.best_score = total["mean_turns_completed"]
+                self.writer.add_scalar(f"eval/{name}", row[name], state.step)
+        if diverse["laps_driven"] > state.best_score:  # how far it drives from anywhere
+            state.best_score = diverse["laps_driven"]
             save_weights(os.path.join(self.dir, "best.pt"), state.q_net, self.args, state.step)
             if self.writer is not None:
                 self.write_best_drive(evaluate, state.step)
@@ -1082,7 +1089,8 @@ def evaluation_summary(args, label, episodes, lap_length, gif_frames, quiet):
               "{sprite_collisions}, off road {off_road}), distance {distance:.0f}, mean speed "
               "{mean_speed:.3f} of max".format(**total))
     summary = {"checkpoint": label, "config": network_config(args), "seed": args.seed,
-               "random_start_steps": args.random_start_steps, "eval_laps": args.eval_laps,
+               "eval_starts": args.eval_starts, "random_start_steps": args.random_start_steps,
+               "eval_laps": args.eval_laps,
                "track": args.track, "track_seed": args.track_seed, "traffic": args.traffic,
                "sprites": args.sprites, "episodes": episodes, "total": total}
     if args.json:

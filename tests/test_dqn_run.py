@@ -109,23 +109,37 @@ def evaluation_rows(run_dir):
 
 
 def test_best_pt_holds_the_weights_that_drove_furthest(dqn, smoke_run):
-    """evaluations.csv has a greedy evaluation every --eval-every steps once learning runs, and
-    best.pt is the first of those with the most turns: evaluated again it scores the same."""
+    """evaluations.csv has a greedy evaluation every --eval-every steps once learning runs, the
+    paper's test beside the diverse one, and best.pt is the first of those that drove furthest
+    from diverse starts: evaluated again it drives the same."""
     tmp_path, _ = smoke_run
     run_dir = tmp_path / "smoke"
     rows = evaluation_rows(run_dir)
     assert [int(row["step"]) for row in rows] == [200, 300], (
         "learning starts after step 100: evaluations at steps 200 and 300 (--eval-every 100)")
     assert list(rows[0]) == list(plumbing.EVALUATIONS)
-    scores = [float(row["mean_turns_completed"]) for row in rows]
+    scores = [float(row["diverse_laps_driven"]) for row in rows]
     weights, saved = plumbing.load_weights(str(run_dir / "best.pt"))
     assert saved["step"] == int(rows[scores.index(max(scores))]["step"])
     args = dqn.Args(**saved["args"])
     q_net = dqn.make_network(plumbing.network_config(args), torch.device("cpu"))
     q_net.load_state_dict(weights)
     again = dqn.greedy_evaluation(q_net, args, torch.device("cpu"))
-    assert again["mean_turns_completed"] == max(scores)
-    assert again["distance"] > 0 and again["episodes"] == 2
+    assert again["diverse"]["laps_driven"] == pytest.approx(max(scores))
+    assert again["line"]["distance"] > 0 and again["line"]["episodes"] == 2
+
+
+def test_diverse_starts_differ_and_repeat(dqn):
+    """The diverse evaluation starts at other places, offsets and speeds in each episode, the
+    same ones for the same seed; the paper's test starts every episode at the line."""
+    starts = [dqn.evaluation_start("diverse", seed) for seed in range(100, 110)]
+    assert starts == [dqn.evaluation_start("diverse", seed) for seed in range(100, 110)]
+    assert len({s["start_position"] for s in starts}) == 10
+    assert all(abs(s["start_x"]) <= 0.5 and 0 <= s["start_speed"] <= 0.6 for s in starts)
+    assert dqn.evaluation_start("line", 100) == {}
+    args = dqn.Args(track="easy", obs_size=36, episodes=3, eval_laps=1, eval_starts="diverse")
+    summary = dqn.drive_episodes(args, lambda state, env: (2, None), "straight", quiet=True)
+    assert len({e["distance"] for e in summary["episodes"]}) == 3
 
 
 def test_evaluations_during_training_leave_the_run_unchanged(dqn, tmp_path, smoke_run):

@@ -18,10 +18,9 @@ BEFORE = ["--track", "easy", "--obs-size", "36", "--replay-size", "800", "--lear
           "--total-steps", "1200", "--checkpoint-every", "600"]
 
 
-def read_rows(path):
+def read_rows(path, leave_out=("steps_per_second",)):
     with open(path, newline="") as f:
-        return [{k: v for k, v in row.items() if k != "steps_per_second"}
-                for row in csv.DictReader(f)]
+        return [{k: v for k, v in row.items() if k not in leave_out} for row in csv.DictReader(f)]
 
 
 @pytest.mark.parametrize("name, flags", [("uniform", []),
@@ -33,16 +32,21 @@ def test_a_short_run_writes_what_the_single_file_trainer_wrote(dqn, tmp_path, na
     CPU; after it, another CPU's float rounding may change a greedy action (results/README.md),
     so the whole file is compared only where the first learning row agrees."""
     dqn.main([*BEFORE, *flags, "--runs-dir", str(tmp_path), "--run-name", name])
-    before = read_rows(DATA / name / "metrics.csv")
-    after = read_rows(tmp_path / name / "metrics.csv")
+    # `laps` left out: for an episode that starts off the line the env now counts whole lap
+    # lengths driven, where it counted crossings of the start line (sim/env.py, Version History)
+    leave_out = ("steps_per_second", "laps")
+    before = read_rows(DATA / name / "metrics.csv", leave_out)
+    after = read_rows(tmp_path / name / "metrics.csv", leave_out)
     warm_up = [row for row in before if row["loss"] == ""]
     assert warm_up and after[:len(warm_up)] == warm_up, "the random warm-up must be identical"
     first = len(warm_up)
     if after[first]["mean_q"] != before[first]["mean_q"]:
         pytest.skip("this CPU rounds torch's kernels differently: only the warm-up is comparable")
     assert after == before
-    assert (read_rows(tmp_path / name / "evaluations.csv")
-            == read_rows(DATA / name / "evaluations.csv"))
+    # the paper's test, as before; the diverse evaluation's columns are new
+    new = read_rows(tmp_path / name / "evaluations.csv")
+    assert [{k: row[k] for k in plumbing.EVALUATIONS[:7]} for row in new] == read_rows(
+        DATA / name / "evaluations.csv")
 
 
 def test_checksum_sees_one_flipped_bit_in_any_part():
