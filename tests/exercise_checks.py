@@ -107,32 +107,33 @@ def losses_at(loss, xs, weights=None):
 XS = [0.0, 0.5, -0.5, 1.0, 2.0, -3.0]
 
 
+def check_loss(loss, name, expected, mistakes):
+    """A loss of single samples XS against known answers, then of a batch: mean and weights."""
+    grade(losses_at(loss, XS), expected, mistakes, f"{name} of one sample x in {XS}")
+    check_weights_and_mean(loss, name, [expected[1], expected[4]])
+
+
 def check_5(m):
     """huber_loss: threshold 1, weighted, batch mean."""
-    got = losses_at(m.huber_loss, XS)
-    grade(got, [0.0, 0.125, 0.125, 0.5, 1.5, 2.5], [
-        ([0.0, 0.25, 0.25, 1.0, 2.0, 3.0], "your loss is the paper's min(|x|, x^2) of eq. (5): "
-                                           "the Huber loss's quadratic part has a factor 1/2"),
+    paper = [0.0, 0.25, 0.25, 1.0, 2.0, 3.0]
+    check_loss(m.huber_loss, "huber_loss", [0.0, 0.125, 0.125, 0.5, 1.5, 2.5], [
+        (paper, "your loss is the paper's min(|x|, x^2) of eq. (5): the Huber loss's quadratic "
+                "part has a factor 1/2"),
         ([0.0, 0.25, 0.25, 1.0, 1.5, 2.5], "your quadratic part lacks its factor 1/2 (the two "
                                            "parts then do not meet at |x| = 1)"),
-        ([0.0, 0.125, 0.125, 0.5, 2.0, 4.0], "the quadratic part must end at |x| = 1 (your "
-                                             "threshold is larger)"),
-        ([0.0, 0.25, 0.25, 0.75, 1.75, 2.75], "the quadratic part must end at |x| = 1 (your "
-                                              "threshold is smaller)"),
-    ], "huber_loss of one sample x in " + str(XS))
-    check_weights_and_mean(m.huber_loss, "huber_loss", [0.125, 1.5])
+        ([0.0, 0.125, 0.125, 0.5, 2.0, 4.0], "the quadratic part must end at |x| = 1 (yours "
+                                             "ends at 2)"),
+    ])
 
 
 def check_6(m):
     """paper_loss, eq. (5): min(|x|, x^2), weighted, batch mean."""
-    got = losses_at(m.paper_loss, XS)
-    grade(got, [0.0, 0.25, 0.25, 1.0, 2.0, 3.0], [
-        ([0.0, 0.125, 0.125, 0.5, 1.5, 2.5], "your loss is the true Huber loss; eq. (5) has no "
-                                             "factor 1/2"),
+    huber = [0.0, 0.125, 0.125, 0.5, 1.5, 2.5]
+    check_loss(m.paper_loss, "paper_loss", [0.0, 0.25, 0.25, 1.0, 2.0, 3.0], [
+        (huber, "your loss is the true Huber loss; eq. (5) has no factor 1/2"),
         ([0.0, 0.25, 0.25, 1.0, 4.0, 9.0], "your loss keeps growing as x^2 beyond |x| = 1; "
                                            "eq. (5) grows linearly there"),
-    ], "paper_loss of one sample x in " + str(XS))
-    check_weights_and_mean(m.paper_loss, "paper_loss", [0.25, 2.0])
+    ])
 
 
 def check_weights_and_mean(loss, name, values):
