@@ -11,10 +11,17 @@ steps per CPU second of this process is printed too, as it is less disturbed by 
 and so is the share of the loop's own time spent inside its network calls (q_values and learn),
 measured in the same run: the least disturbed estimate of the same ratio.
 
+With --peer sb3, only uniform replay runs (SB3's kind), and each repeat also times
+Stable-Baselines3's DQN("CnnPolicy") on the same env over the same steps after learning starts
+(settings matched in sb3_dqn), after our loop in even repeats and before it in odd ones, and
+prints the ratio ours / SB3.
+
     python bench/bench_train.py                    # defaults: the script's default network
     python bench/bench_train.py --steps 4000 --repeats 3
+    python bench/bench_train.py --peer sb3 --repeats 3   # needs pip install 'dqn-racer[sb3]'
 """
 import argparse
+import importlib.util
 import pathlib
 import sys
 import tempfile
@@ -79,6 +86,45 @@ def loop_steps_per_second(args):
             inside[0] / learning_seconds)
 
 
+def sb3_dqn(args):
+    """SB3's DQN on our trainer's env (our training's random starts too) with our settings where
+    SB3 has them. What differs: SB3's DQN has no Double DQN (its target is max_a Q^(s', a), one
+    forward pass fewer per update), it always clips the gradient norm (inf here: a no-op that
+    still computes the norm), it counts the target period in env steps (ours in updates, so
+    ours x train_frequency), it stores s and s' apart in its own replay, and it moves the
+    channels first with VecTransposeImage."""
+    import gymnasium as gym
+    from stable_baselines3 import DQN
+
+    env = dqn_racer.make_env(args)
+    env.close()
+    return DQN(
+        "CnnPolicy", gym.make(env.spec, start_position="random"), seed=args.seed, device="cpu",
+        buffer_size=args.replay_size, learning_starts=args.learning_starts,
+        train_freq=args.train_frequency, gradient_steps=1, batch_size=args.batch_size,
+        target_update_interval=args.target_period * args.train_frequency, gamma=args.gamma,
+        learning_rate=args.learning_rate, max_grad_norm=float("inf"),
+        exploration_initial_eps=args.eps_end, exploration_final_eps=args.eps_end,
+        policy_kwargs={"optimizer_class": torch.optim.Adam, "normalize_images": True})
+
+
+def sb3_steps_per_second(args):
+    """(steps per wall second, per CPU second) of SB3's DQN.learn() after learning starts."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class LearningClock(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps == args.learning_starts:
+                self.start = time.perf_counter(), time.process_time()
+            return True
+
+    model, clock = sb3_dqn(args), LearningClock()
+    model.learn(total_timesteps=args.total_steps, callback=clock)
+    wall, cpu = time.perf_counter() - clock.start[0], time.process_time() - clock.start[1]
+    steps = args.total_steps - args.learning_starts
+    return steps / wall, steps / cpu
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=2000, help="measured steps after learning "
@@ -87,8 +133,13 @@ def main():
     parser.add_argument("--repeats", type=int, default=1, help="pairs of runs per replay kind")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
     parser.add_argument("--track", default="v2")
+    parser.add_argument("--peer", choices=["sb3"], help="time this library's DQN beside our "
+                        "uniform-replay loop")
     cli = parser.parse_args()
-    for prioritized in (False, True):
+    if cli.peer == "sb3" and importlib.util.find_spec("stable_baselines3") is None:
+        sys.exit("--peer sb3 needs Stable-Baselines3: pip install 'dqn-racer[sb3]' "
+                 "(or 'stable-baselines3>=2.3')")
+    for prioritized in (False,) if cli.peer else (False, True):
         name = "prioritized" if prioritized else "uniform"
         # epsilon reaches its end at once, so nearly every step needs a forward pass, as in bare
         args = dqn_racer.Args(
@@ -98,12 +149,20 @@ def main():
             threads=cli.threads, track=cli.track)
         plumbing.seed_everything(args.seed, torch.device("cpu"), args.threads)
         for repeat in range(cli.repeats):
+            if cli.peer and repeat % 2 == 1:
+                peer, peer_cpu = sb3_steps_per_second(args)
             bare, bare_cpu = bare_steps_per_second(args, cli.steps)
             loop, loop_cpu, network_share = loop_steps_per_second(args)
+            if cli.peer and repeat % 2 == 0:
+                peer, peer_cpu = sb3_steps_per_second(args)
             print(f"{name:12s} run {repeat}: loop {loop:6.1f} steps/s, bare network bound "
                   f"{bare:6.1f} steps/s, ratio {loop / bare:.3f} | per CPU second: loop "
                   f"{loop_cpu:6.1f}, bare {bare_cpu:6.1f}, ratio {loop_cpu / bare_cpu:.3f} | "
                   f"network calls {network_share:.1%} of the loop's time", flush=True)
+            if cli.peer:
+                print(f"{'':12s} sb3 DQN {'after' if repeat % 2 == 0 else 'before'} our loop: "
+                      f"{peer:6.1f} steps/s, ours / SB3 {loop / peer:.3f} | per CPU second: "
+                      f"{peer_cpu:6.1f}, ours / SB3 {loop_cpu / peer_cpu:.3f}", flush=True)
 
 
 if __name__ == "__main__":
