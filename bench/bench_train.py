@@ -19,6 +19,7 @@ prints the ratio ours / SB3.
     python bench/bench_train.py                    # defaults: the script's default network
     python bench/bench_train.py --steps 4000 --repeats 3
     python bench/bench_train.py --peer sb3 --repeats 3   # needs pip install 'dqn-racer[sb3]'
+    python bench/bench_train.py --peer sb3 --no-double   # the same target as SB3's DQN
 """
 import argparse
 import importlib.util
@@ -133,6 +134,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=1, help="pairs of runs per replay kind")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
     parser.add_argument("--track", default="v2")
+    parser.add_argument("--no-double", action="store_true", help="our loop with the DQN target "
+                        "(3) instead of Double DQN (4): the algorithm SB3's DQN runs")
     parser.add_argument("--peer", choices=["sb3"], help="time this library's DQN beside our "
                         "uniform-replay loop")
     cli = parser.parse_args()
@@ -146,7 +149,7 @@ def main():
             run_name=f"bench_{name}", total_steps=cli.learning_starts + cli.steps,
             learning_starts=cli.learning_starts, replay_size=cli.learning_starts + cli.steps,
             eps_decay_steps=1, checkpoint_every=10 ** 9, prioritized=prioritized,
-            threads=cli.threads, track=cli.track)
+            threads=cli.threads, track=cli.track, double=not cli.no_double)
         plumbing.seed_everything(args.seed, torch.device("cpu"), args.threads)
         for repeat in range(cli.repeats):
             if cli.peer and repeat % 2 == 1:
