@@ -11,6 +11,8 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 import baselines  # noqa: E402
+import sim  # noqa: E402
+from sim.track import MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH  # noqa: E402
 
 
 def test_scripted_target_is_the_inside_of_the_coming_bend():
@@ -32,3 +34,126 @@ def test_scripted_driver_completes_laps_and_random_does_not(capsys):
     assert scripted["turns_completed"] == 2 * 20, "a lap of v2 has 20 curve sections"
     random = baselines.main(["--policy", "random", *common])["total"]
     assert random["crashes"] == 2 and random["laps"] == 0, "random driving crashes early"
+
+
+def test_curve_speed_limit_is_where_steering_beats_the_drift():
+    # 2 s >= 2 * 0.3 * |c| * s^2  ->  s <= 1 / (0.3 |c|), times the 0.9 margin
+    assert baselines.curve_speed_limit([0.0, 2.0, 4.0, -6.0]) == pytest.approx(
+        [1.0, 1.0, 0.9 / 1.2, 0.9 / 1.8])
+
+
+def test_bend_speed_brakes_in_time_for_the_bend_ahead():
+    curve = np.zeros(200)
+    curve[20:80] = 4.0   # limit 0.75 from segment 20 on
+    # at speed 1 one decision covers 12 segments, then 8 segments (8/60 s at s = 1) to brake in
+    assert baselines.bend_speed(curve, 0, 1.0) == pytest.approx(np.sqrt(0.75 ** 2 + 2 * 8 / 60))
+    assert baselines.bend_speed(curve, 10, 1.0) == pytest.approx(0.75), "no room left: 0.75 now"
+    assert baselines.bend_speed(curve, 100, 1.0) == 1.0, "a straight ahead"
+
+
+def test_throttle_is_the_fastest_choice_within_the_limit():
+    assert baselines.throttle_for(0.5, 0.6) == (True, False)
+    assert baselines.throttle_for(1.0, 1.0) == (True, False), "at max speed, full throttle"
+    assert baselines.throttle_for(0.5, 0.47) == (False, False), "coasting loses 0.04"
+    assert baselines.throttle_for(0.5, 0.4) == (False, True), "braking loses 0.2"
+
+
+def test_speed_profile_and_lateral_rollout_follow_the_physics():
+    straight = np.zeros(1000)
+    travelled, moving, after, curves, keys = baselines.speed_profile(straight, 0.0, 1.0, 1.0)
+    assert keys == (True, False) and np.all(moving == 1.0) and np.all(after == 1.0)
+    np.testing.assert_allclose(travelled, 200.0 * np.arange(15 * 12), err_msg="a segment each")
+    # braking at cap 0.2 from speed 1: -1/60 per update until 0.2 is in reach of a decision
+    _, _, slowed, _, keys = baselines.speed_profile(straight, 0.0, 1.0, 0.2)
+    assert keys == (False, True) and slowed[11] == pytest.approx(0.8)
+    xs, steer = baselines.lateral_rollout(0.0, np.array([0.6, 0.0]), moving, curves)
+    # steering moves x by 2 s dt per update: 0.4 per decision at top speed
+    assert steer.tolist() == [1, 0] and xs[0, 11] == pytest.approx(0.4) and np.all(xs[1] == 0)
+    bend = np.full(180, 4.0)  # +4 drifts x left by 2 * 0.3 * 4 / 60 = 0.04 per update at s = 1
+    xs, _ = baselines.lateral_rollout(0.0, np.array([-1.0]), moving, bend)
+    assert xs[0, 11] == pytest.approx(12 * (-2 / 60 - 0.04))
+
+
+def test_first_crash_meets_a_slower_car_in_the_players_segment():
+    travelled, moving = 200.0 * np.arange(180), np.ones(180)
+    xs = np.zeros((2, 180))
+    xs[1] = 0.6
+    car = (np.array([1000.0]), np.zeros((180, 1)), np.array([0.5]), np.array([0.3]))
+    # player's segment before update u: u; the car's after it: (1000 + 100 (u + 1)) // 200,
+    # equal first at u = 10; at x 0.6 the centres are 0.6 apart, more than 0.24 + 0.05
+    assert baselines.first_crash(xs, travelled, moving, 0.0, car, 1.0).tolist() == [10, 180]
+    faster_car = (car[0], car[1], np.array([1.0]), car[3])
+    assert baselines.first_crash(xs, travelled, moving, 0.0, faster_car, 1.0).tolist() == [
+        180, 180], "a car at least as fast is never hit"
+    assert baselines.first_crash(xs, travelled, moving, 0.0, car, 0.6).tolist() == [10, 0], (
+        "x 0.6 is beyond x_bound 0.6 - 0.05")
+
+
+def place_cars(env, gaps, offsets, speed):
+    """Replace the env's traffic with cars `gaps` segments ahead of the player."""
+    sim_env = env.unwrapped
+    segment = (sim_env.player.position + PLAYER_Z) // SEGMENT_LENGTH
+    traffic = sim_env.traffic
+    traffic.z = (segment + np.asarray(gaps, dtype=float)) * SEGMENT_LENGTH
+    traffic.offset = np.asarray(offsets, dtype=float)
+    traffic.speed = np.full(len(gaps), speed * MAX_SPEED)
+    traffic.kind = np.full(len(gaps), traffic.kind[0])
+    traffic.plan = None
+
+
+def drive(env, steps):
+    """scripted9 for `steps` steps without a crash: (speed as a fraction of max, segment) after
+    each step, as two arrays."""
+    speeds, segments = [], []
+    for _ in range(steps):
+        _, _, terminated, _, info = env.step(baselines.scripted9_action(env))
+        assert not terminated, f"scripted9 crashed: {info['collision'] or 'off road'}"
+        speeds.append(info["speed"] / MAX_SPEED)
+        segments.append(info["segment"])
+    return np.array(speeds), np.array(segments)
+
+
+def gap_to_first_car(env):
+    """World units from the player to car 0, in (-lap / 2, lap / 2]."""
+    length = env.track.length
+    return (env.traffic.z[0] - env.player.position - PLAYER_Z + length / 2) % length - length / 2
+
+
+def test_scripted9_passes_a_slow_car_in_its_lane():
+    env = sim.RacerEnv(track="straight", traffic=1, action_set="9")
+    env.reset(seed=0, options={"start_speed": 1.0})
+    place_cars(env, [25], [0.0], 0.25)
+    speeds, _ = drive(env, 15)
+    assert min(speeds) > 0.9, "it steers around instead of braking"
+    assert gap_to_first_car(env) < 0, "the car is behind"
+
+
+def test_scripted9_brakes_behind_a_row_of_cars_across_the_road():
+    env = sim.RacerEnv(track="straight", traffic=5, action_set="9")
+    env.reset(seed=0, options={"start_speed": 1.0})
+    # 0.4 apart, each blocking centres within 0.24 of its own: no way through
+    place_cars(env, [40] * 5, [-0.8, -0.4, 0.0, 0.4, 0.8], 0.25)
+    speeds, _ = drive(env, 50)
+    assert np.mean(speeds[25:]) == pytest.approx(0.25, abs=0.03), "it follows at their speed"
+    assert gap_to_first_car(env) > 0, "behind them"
+
+
+def test_scripted9_brakes_for_the_long_bend_of_the_hilly_track():
+    """v4's 600 segments of curve +4 from segment 2115 (the 3-action driver leaves the road in
+    it at top speed): entered at top speed, driven through at the bend's limit 0.75."""
+    env = sim.RacerEnv(track="v4", action_set="9")
+    first, count, curve = env.track.sections[10]
+    assert (first, count, curve) == (2115, 600, 4.0)
+    env.reset(seed=0, options={"start_position": (first - 60) / env.track.n_segments,
+                               "start_speed": 1.0})
+    speeds, segments = drive(env, 80)
+    assert segments[-1] > first + count, "through the bend"
+    in_bend = env.track.curve[segments] == curve  # its middle 200 segments, eased in and out
+    assert in_bend.sum() > 20 and max(speeds[in_bend]) <= 0.75 + 0.04, (
+        "at most one throttle decision above the limit 0.75")
+
+
+def test_scripted9_needs_the_nine_actions(capsys):
+    with pytest.raises(SystemExit):
+        baselines.main(["--policy", "scripted9", "--track", "v4"])
+    assert "--action-set 9" in capsys.readouterr().err
