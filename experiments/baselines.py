@@ -23,6 +23,9 @@ Every option after --policy is a dqn_racer.py flag (track, traffic, --random-sta
   physics, so it ignores them.
 
     python experiments/baselines.py --policy scripted9 --track v4 --action-set 9 --episodes 10 --seed 200 --json results/baseline_scripted9_v4.json
+
+--start-check N drives N diverse starts (random segment, x and speed) for 3 s each instead and
+counts the crashes: whether the world gives a driver a fair chance from such starts.
 """
 import argparse
 import pathlib
@@ -251,9 +254,44 @@ def scripted9_policy(state, env):
     return scripted9_action(env), None
 
 
+START_CHECK_STEPS = 15  # 3 s of driving after each diverse start
+
+
+def start_check(args, policy, starts):
+    """Drive `starts` diverse starts for START_CHECK_STEPS steps each: a random segment, x drawn
+    from U(-0.5, 0.5), a speed from U(0, 1) of max (from default_rng(args.seed)), then
+    args.random_start_steps random actions; env seeds args.seed, args.seed + 1, ... Prints and
+    returns how many crashed, how (car / sprite / off_road), and how many on the first step."""
+    env = dqn_racer.make_env(args)
+    rng = np.random.default_rng(args.seed)
+    crashes, first_step = {}, 0
+    for start in range(starts):
+        options = {"start_position": "random", "start_x": float(rng.uniform(-0.5, 0.5)),
+                   "start_speed": float(rng.uniform(0, 1)),
+                   "random_start_steps": args.random_start_steps}
+        env.reset(seed=args.seed + start, options=options)
+        for step in range(START_CHECK_STEPS):
+            _, _, terminated, truncated, info = env.step(policy(None, env)[0])
+            if terminated:
+                cause = info["collision"] or "off_road"
+                crashes[cause] = crashes.get(cause, 0) + 1
+                first_step += step == 0
+            if terminated or truncated:
+                break
+    env.close()
+    result = {"starts": starts, "crashes": sum(crashes.values()), "by_cause": crashes,
+              "on_the_first_step": first_step}
+    print("start check: {crashes}/{starts} diverse starts crashed within 3 s ({by_cause}), "
+          "{on_the_first_step} on the first step".format(**result))
+    return result
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", choices=["random", "scripted", "scripted9"], required=True)
+    parser.add_argument("--start-check", type=int, default=0, metavar="N",
+                        help="instead of the evaluation: N diverse starts (random segment, x, "
+                        "speed), 3 s each; count the crashes")
     known, rest = parser.parse_known_args(argv)
     trainer_parser = plumbing.build_parser(dqn_racer.Args)
     args = dqn_racer.Args(**vars(trainer_parser.parse_args(rest)))
@@ -272,6 +310,8 @@ def main(argv=None):
         if args.action_set != "9":
             trainer_parser.error("--policy scripted9 needs --action-set 9 (it brakes)")
         policy = scripted9_policy
+    if known.start_check:
+        return start_check(args, policy, known.start_check)
     return dqn_racer.drive_episodes(args, policy, f"baseline:{known.policy}")
 
 

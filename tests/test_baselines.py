@@ -157,3 +157,14 @@ def test_scripted9_needs_the_nine_actions(capsys):
     with pytest.raises(SystemExit):
         baselines.main(["--policy", "scripted9", "--track", "v4"])
     assert "--action-set 9" in capsys.readouterr().err
+
+
+def test_start_check_counts_crashes_of_diverse_starts(capsys):
+    calm = baselines.main(["--policy", "scripted9", "--action-set", "9", "--track", "straight",
+                           "--start-check", "3", "--seed", "0"])
+    assert calm == {"starts": 3, "crashes": 0, "by_cause": {}, "on_the_first_step": 0}
+    wild = baselines.main(["--policy", "random", "--track", "v2", "--start-check", "3",
+                           "--seed", "0", "--random-start-steps", "0"])
+    assert wild == {"starts": 3, "crashes": 1, "by_cause": {"off_road": 1},
+                    "on_the_first_step": 0}, "random steering leaves the road of v2 once"
+    assert "diverse starts crashed within 3 s" in capsys.readouterr().out
