@@ -12,6 +12,9 @@ Deviations from JavaScript Racer / the cs231n-project environment:
   the throttle held before the first observation; the agent's first action then covers the
   usual 4 frames (the page's first post covered those 5 frames with no choice of action).
 - "random" tracks with track_seed=None use seed 0, so every env gets the same layout.
+- A start faster than the slowest car (start_speed > 0.25; the game starts at 0) has no car
+  within braking distance ahead (physics.start_clearance; see tutorial.md section 13 for the
+  measurement behind it).
 """
 import bisect
 
@@ -20,7 +23,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sim import physics
-from sim.physics import PlayerState, make_traffic
+from sim.physics import PlayerState, clear_ahead, make_traffic, start_clearance
 from sim.render import Renderer, to_gray
 from sim.rewards import REWARDS, in_lane, lane
 from sim.track import (MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH, STEP, TRACK_NAMES, make_track,
@@ -148,7 +151,10 @@ class RacerEnv(gym.Env):
     start_speed the speed (a fraction of max speed) before the 5 frames. If the 5 frames or
     the random actions end the episode (a crash, |x| > x_bound), reset starts again with fresh
     draws (up to 100 times, then RuntimeError). With sprites and traffic, roadside sprites and
-    cars are re-drawn from np_random at every reset.
+    cars are re-drawn from np_random at every reset; at a start_speed above the slowest car's
+    (0.25), the cars drawn within physics.start_clearance segments ahead of the player (2 at
+    0.3, 9 at 0.5, 38 at 1.0: braking alone then avoids every car) are moved to segments drawn
+    uniformly from the rest of the lap.
 
     ## Episode End
     Terminated after the frame on which the car hits a car or a roadside sprite or |x| > x_bound
@@ -402,6 +408,11 @@ class RacerEnv(gym.Env):
         self._laps_by_length = start_position != 0
         self.traffic = (make_traffic(self.track, self.np_random, self.n_cars)
                         if self.n_cars else None)
+        clearance = start_clearance(start_speed, START_FRAMES * PHYSICS_PER_FRAME
+                                    + SUB_FRAMES * PHYSICS_PER_FRAME)
+        if self.traffic is not None and clearance:
+            start_segment = int((self.player.position + PLAYER_Z) // SEGMENT_LENGTH)
+            clear_ahead(self.track, self.traffic, start_segment, clearance, self.np_random)
         self.steps = 0
         self._wraps = 0
         self._turns = 0

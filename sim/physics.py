@@ -207,6 +207,32 @@ def make_traffic(track, rng, n_cars):
     )
 
 
+SLOWEST_CAR = 0.25  # make_traffic's lowest speed, as a fraction of max speed
+
+
+def start_clearance(start_speed, uncontrolled_updates):
+    """Segments ahead of a player starting at start_speed (a fraction of max speed) that must
+    hold no car for braking alone to avoid every car: the player's lead over the slowest car
+    during `uncontrolled_updates` physics updates (the reset's throttle frames and the first
+    decision) plus the braking distance from that lead speed, at BRAKING (max speed per
+    second): 30 d^2 segments for a speed difference d. 0 when no car is slower."""
+    lead = max(0.0, start_speed - SLOWEST_CAR)
+    return math.ceil(uncontrolled_updates * lead + lead * lead / 2 / STEP)
+
+
+def clear_ahead(track, traffic, player_segment, segments, rng):
+    """Move every car within `segments` segments ahead of player_segment (its own segment
+    included) to a segment drawn uniformly from the rest of the lap, in place (`traffic.plan`
+    is reset); nothing is drawn when no car is there."""
+    n = track.n_segments
+    ahead = (traffic.z // SEGMENT_LENGTH - player_segment) % n <= segments
+    count = int(ahead.sum())
+    if count:
+        free = rng.integers(n - segments - 1, size=count)
+        traffic.z[ahead] = (player_segment + segments + 1 + free) % n * SEGMENT_LENGTH
+        traffic.plan = None
+
+
 def increase(start, inc, maximum):
     """start + inc wrapped into [0, maximum) (the game's Util.increase)."""
     result = start + inc

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 import sim
 from sim.env import ACTION_SETS, lap_lengths_clock
 from sim.render import to_gray
+from sim.track import PLAYER_Z
 from sim.rewards import REWARD_ALIASES, REWARDS, in_lane, lane, speed_fraction
 
 INFO_KEYS = {"speed", "max_speed", "x", "collision", "off_road", "in_lane", "lane", "progress",
@@ -377,3 +378,24 @@ def test_bad_action_raises_value_error(action):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(action)
+
+
+def test_a_fast_start_has_no_car_within_braking_distance():
+    """At start_speed 1 the reset clears start_clearance(1.0, 27) = 38 segments ahead; in the 5
+    throttle frames (15 updates) the player gains at most 15 * 0.75 segments on a car, so at
+    the first observation every car ahead is more than 38 - 11.25 - 1 segments away (and no car
+    behind can pass a player at top speed). Below the slowest car's speed nothing is moved."""
+    env = gym.make("RacerTraffic-v0")
+    sim_env = env.unwrapped
+    n = sim_env.track.n_segments
+    nearest = []
+    for seed in range(5):
+        env.reset(seed=seed, options={"start_position": 0.5, "start_speed": 1.0})
+        player = (sim_env.player.position + PLAYER_Z) // 200
+        gaps = (sim_env.traffic.z // 200 - player) % n
+        nearest.append(gaps[gaps < n / 2].min())
+    assert min(nearest) > 25, nearest
+    env.reset(seed=3, options={"start_position": 0.5})
+    still = sim_env.traffic.z.copy()
+    env.reset(seed=3, options={"start_position": 0.5, "start_speed": 0.2})
+    np.testing.assert_array_equal(sim_env.traffic.z, still)

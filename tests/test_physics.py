@@ -230,3 +230,28 @@ def test_planned_car_updates_equal_the_reference(name, n_cars):
         np.testing.assert_allclose(fast.offset, slow.offset, rtol=0, atol=1e-12)
         assert [(z, pytest.approx(o)) for z, o, _, _ in here] == expected
     assert steered > 50  # the scenario does exercise the AI
+
+
+def test_start_clearance_is_the_lead_over_the_slowest_car_plus_its_braking_distance():
+    assert P.start_clearance(0.0, 27) == 0 and P.start_clearance(0.25, 27) == 0, (
+        "no car is slower than the player: nothing to clear")
+    # lead 0.75 of a segment per update: 27 updates give 20.25, braking 0.75^2 / 2 s at 60
+    # segments per second gives 16.875 more
+    assert P.start_clearance(1.0, 27) == 38
+    assert P.start_clearance(0.5, 27) == 9  # 6.75 + 1.875
+
+
+def test_clear_ahead_moves_only_the_cars_in_reach():
+    track = make_track("straight")
+    n = track.n_segments
+    segments = np.array([n - 1, 0, 5, 10, 11, 50])
+    traffic = P.Traffic(z=segments * float(SEGMENT_LENGTH), offset=np.zeros(6),
+                        speed=np.full(6, 3000.0), kind=np.zeros(6, dtype=np.int16))
+    P.clear_ahead(track, traffic, 0, 10, np.random.default_rng(0))
+    moved = traffic.z // SEGMENT_LENGTH
+    assert moved[[0, 4, 5]].tolist() == [n - 1, 11, 50], "behind or beyond reach: kept"
+    assert np.all((moved[1:4] > 10) & (moved[1:4] < n)), "to the rest of the lap"
+    assert np.all(traffic.z % SEGMENT_LENGTH == 0), "at segment starts, like make_traffic"
+    before = traffic.z.copy()
+    P.clear_ahead(track, traffic, 0, 10, None)  # nothing in reach: no draw
+    np.testing.assert_array_equal(traffic.z, before)
