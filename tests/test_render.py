@@ -7,6 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
+import sim
 from sim import render
 from sim.physics import PlayerState, Traffic
 from sim.render import Renderer, RoadArrays, project, road_rows, to_gray, visible_segments
@@ -402,3 +403,30 @@ def test_bad_sizes_raise(width, height, bad):
 def test_track_shorter_than_the_draw_distance_is_refused():
     with pytest.raises(ValueError, match="200 segments"):
         Renderer(hand_track(flat(200)), 84, 84)
+
+
+def car_pixels(gap):
+    """Pixels of the 84x84 frame that one car (width 0.3) on the centre line `gap` segments ahead
+    of the player changes on the straight track, and the (columns, rows) they span."""
+    env = sim.RacerEnv(track="straight", traffic=1)
+    env.reset(seed=0)
+    assert env.traffic.width[0] == pytest.approx(0.3)
+    env.player.bounce = 0.0
+    segment = (env.player.position + PLAYER_Z) // SEGMENT_LENGTH
+    frames = []
+    for ahead in (gap, env.track.n_segments // 2):  # the car, then the car far out of sight
+        env.traffic.z = np.array([(segment + ahead) * SEGMENT_LENGTH])
+        env.traffic.offset = np.zeros(1)
+        env.traffic.plan = None
+        frames.append(Renderer(env.track, 84, 84).render(env.player, env.traffic))
+    changed = np.any(frames[0] != frames[1], axis=2)
+    return int(changed.sum()), int(changed.any(axis=0).sum()), int(changed.any(axis=1).sum())
+
+
+def test_how_big_a_car_ahead_is_in_the_agents_frame():
+    """Braking from top speed to the slowest car (0.25) takes 30 * 0.75^2 = 17 segments, plus 9
+    of closing in a 0.2 s decision: a car 26 segments ahead is what an agent must see to brake
+    in time, and it is 10 pixels of 84 x 84."""
+    assert car_pixels(5) == (110, 12, 11)
+    assert car_pixels(26) == (10, 4, 3)
+    assert car_pixels(40) == (3, 2, 2)
