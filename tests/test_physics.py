@@ -1,4 +1,5 @@
-"""One physics update (spec A5) against hand-computed answers (spec A2, A11)."""
+"""One physics update (original_game.md A5) against hand-computed answers (original_game.md A2,
+A11)."""
 from dataclasses import replace
 
 import numpy as np

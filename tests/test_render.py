@@ -1,6 +1,6 @@
-"""The renderer (sim/render.py) against spec A8: geometry invariants, hills and clipping, sizes,
-determinism, and slow references: the game's projection and road pass one segment at a time,
-its sprite pass one sprite and one pixel at a time."""
+"""The renderer (sim/render.py) against original_game.md A8: geometry invariants, hills and
+clipping, sizes, determinism, and slow references: the game's projection and road pass one
+segment at a time, its sprite pass one sprite and one pixel at a time."""
 import math
 import pickle
 
@@ -50,10 +50,10 @@ def road_centres(track, position, width, height, x=0.0):
     return road_rows(proj, owner), proj, owner
 
 
-# --- a slow, obvious reference: spec A8 steps 1-5 one segment at a time -------------------
+# --- a slow, obvious reference: original_game.md A8 steps 1-5 one segment at a time -----
 def reference_road_pass(track, position, player_x, width, height):
-    """Pure-Python spec A8 projection and road pass. Returns per n: (x1, y1, w1, x2, y2, w2)
-    rounded like JS, the list of drawn n and the clip (maxy) each segment saw."""
+    """Pure-Python original_game.md A8 projection and road pass. Returns per n: (x1, y1, w1,
+    x2, y2, w2) rounded like JS, the list of drawn n and the clip (maxy) each segment saw."""
     n_seg = track.n_segments
     js_round = lambda v: math.floor(v + 0.5)
     base = int(position // SEGMENT_LENGTH) % n_seg
@@ -241,7 +241,7 @@ def test_same_state_gives_the_same_frame():
     assert (Renderer(track, 84, 84).render(state, None) != a).any()
 
 
-# --- a slow, obvious reference: spec A8.6 one sprite and one pixel at a time -----------------
+# --- a slow, obvious reference: original_game.md A8.6 one sprite and one pixel at a time --
 def reference_sprite_pass(renderer, track, traffic, state, proj, drawn, drawn_maxy, out):
     """Paint the roadside sprites, cars and player on `out` ((H, W) packed pixels) the way the
     game does: segments from far (n = D-1) to near (n = 1), in each the cars (creation order),

@@ -1,4 +1,4 @@
-"""Track layouts, heights, colours and sprite placement against spec A6/A7/A10."""
+"""Track layouts, heights, colours and sprite placement against original_game.md A6/A7/A10."""
 import numpy as np
 import pytest
 
