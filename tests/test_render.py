@@ -1,12 +1,13 @@
-"""The renderer (sim/render.py) against spec A8: geometry invariants, hills and clipping, sizes,
-determinism, and slow references: the game's projection and road pass one segment at a time,
-its sprite pass one sprite and one pixel at a time."""
+"""The renderer (sim/render.py) against original_game.md A8: geometry invariants, hills and
+clipping, sizes, determinism, and slow references: the game's projection and road pass one
+segment at a time, its sprite pass one sprite and one pixel at a time."""
 import math
 import pickle
 
 import numpy as np
 import pytest
 
+import sim
 from sim import render
 from sim.physics import PlayerState, Traffic
 from sim.render import Renderer, RoadArrays, project, road_rows, to_gray, visible_segments
@@ -49,10 +50,10 @@ def road_centres(track, position, width, height, x=0.0):
     return road_rows(proj, owner), proj, owner
 
 
-# --- a slow, obvious reference: spec A8 steps 1-5 one segment at a time -------------------
+# --- a slow, obvious reference: original_game.md A8 steps 1-5 one segment at a time -----
 def reference_road_pass(track, position, player_x, width, height):
-    """Pure-Python spec A8 projection and road pass. Returns per n: (x1, y1, w1, x2, y2, w2)
-    rounded like JS, the list of drawn n and the clip (maxy) each segment saw."""
+    """Pure-Python original_game.md A8 projection and road pass. Returns per n: (x1, y1, w1,
+    x2, y2, w2) rounded like JS, the list of drawn n and the clip (maxy) each segment saw."""
     n_seg = track.n_segments
     js_round = lambda v: math.floor(v + 0.5)
     base = int(position // SEGMENT_LENGTH) % n_seg
@@ -240,7 +241,7 @@ def test_same_state_gives_the_same_frame():
     assert (Renderer(track, 84, 84).render(state, None) != a).any()
 
 
-# --- a slow, obvious reference: spec A8.6 one sprite and one pixel at a time -----------------
+# --- a slow, obvious reference: original_game.md A8.6 one sprite and one pixel at a time --
 def reference_sprite_pass(renderer, track, traffic, state, proj, drawn, drawn_maxy, out):
     """Paint the roadside sprites, cars and player on `out` ((H, W) packed pixels) the way the
     game does: segments from far (n = D-1) to near (n = 1), in each the cars (creation order),
@@ -402,3 +403,30 @@ def test_bad_sizes_raise(width, height, bad):
 def test_track_shorter_than_the_draw_distance_is_refused():
     with pytest.raises(ValueError, match="200 segments"):
         Renderer(hand_track(flat(200)), 84, 84)
+
+
+def car_pixels(gap):
+    """Pixels of the 84x84 frame that one car (width 0.3) on the centre line `gap` segments ahead
+    of the player changes on the straight track, and the (columns, rows) they span."""
+    env = sim.RacerEnv(track="straight", traffic=1)
+    env.reset(seed=0)
+    assert env.traffic.width[0] == pytest.approx(0.3)
+    env.player.bounce = 0.0
+    segment = (env.player.position + PLAYER_Z) // SEGMENT_LENGTH
+    frames = []
+    for ahead in (gap, env.track.n_segments // 2):  # the car, then the car far out of sight
+        env.traffic.z = np.array([(segment + ahead) * SEGMENT_LENGTH])
+        env.traffic.offset = np.zeros(1)
+        env.traffic.plan = None
+        frames.append(Renderer(env.track, 84, 84).render(env.player, env.traffic))
+    changed = np.any(frames[0] != frames[1], axis=2)
+    return int(changed.sum()), int(changed.any(axis=0).sum()), int(changed.any(axis=1).sum())
+
+
+def test_how_big_a_car_ahead_is_in_the_agents_frame():
+    """Braking from top speed to the slowest car (0.25) takes 30 * 0.75^2 = 17 segments, plus 9
+    of closing in a 0.2 s decision: a car 26 segments ahead is what an agent must see to brake
+    in time, and it is 10 pixels of 84 x 84."""
+    assert car_pixels(5) == (110, 12, 11)
+    assert car_pixels(26) == (10, 4, 3)
+    assert car_pixels(40) == (3, 2, 2)
