@@ -56,13 +56,18 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
-    """An unwritten exercise (its NotImplementedError) is one line naming it, not a traceback."""
+    """An unwritten exercise (its NotImplementedError) is one line naming it, and a grader's
+    diagnosis one line saying what is wrong, not a traceback."""
     outcome = yield
     report = outcome.get_result()
     if call.excinfo is not None and call.excinfo.errisinstance(NotImplementedError):
         match = NOT_DONE.match(str(call.excinfo.value))
         if match:
             report.longrepr = f"Exercise {match[1]} not done yet{match[2]}"
+    elif call.excinfo is not None and call.excinfo.errisinstance(AssertionError) and (
+            item.nodeid.startswith("tests/test_exercises.py")):
+        # a grader's diagnosis is the whole message: no traceback through the grader's code
+        report.longrepr = f"{item.callspec.id}: {str(call.excinfo.value).splitlines()[0]}"
 
 
 def load_trainer(path, name="dqn_racer_under_test"):

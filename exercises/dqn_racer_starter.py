@@ -209,7 +209,7 @@ class UniformReplay:
         raise NotImplementedError('Exercise 2, stacking frames at episode starts: the frame '
                                   "numbers of s' and s, newest first, for a batch; a walk back "
                                   "through the frames stops at an episode's first frame and "
-                                  'repeats it. Our solution uses 5 lines.')
+                                  'repeats it. Our solution uses 6 lines.')
 
     def _valid(self, k):
         """Whether frame number k (an array) ends a transition whose frames are all stored."""
@@ -414,7 +414,7 @@ def learn(q_net, target_net, optimizer, batch, args, device):
                               'target of the setting asked for (args.double, args.double_bug), '
                               'the TD errors, the loss (args.loss, importance weights with '
                               'args.prioritized), one optimizer step (clip with '
-                              'args.max_grad_norm); return LearnStats. Our solution uses 22 '
+                              'args.max_grad_norm); return LearnStats. Our solution uses 25 '
                               'lines.')
 
 

@@ -155,3 +155,14 @@ def test_the_graders_pass_the_solutions(reference):
     for number in range(1, 11):
         check = getattr(checks, f"check_{number}")
         check(reference, reference) if number == 10 else check(reference)
+
+
+def test_the_hints_count_the_solutions_lines():
+    """"Our solution uses N lines" is true: N code lines (no blanks, no comments) in the body."""
+    source = (ROOT / "dqn_racer.py").read_text()
+    lines = source.split("\n")
+    for exercise in make_starter.exercises(source):
+        body = [line for line in lines[exercise.marker_line + 1:exercise.end_line]
+                if line.strip() and not line.strip().startswith("#")]
+        claimed = int(re.search(r"uses (\d+) line", make_starter.HINTS[exercise.number])[1])
+        assert claimed == len(body), f"exercise {exercise.number}: {claimed} vs {len(body)}"
