@@ -61,7 +61,8 @@ class Args:
     # the environment
     track: str = arg("v2", "track", ["v2", "v4", "easy", "straight", "random"])
     track_seed: int = arg(0, "layout of --track random (each seed gives another)", minimum=0)
-    traffic: int = arg(0, "cars (RacerTraffic-v0: --track v4 --traffic 200 --sprites)", minimum=0)
+    traffic: int = arg(0, "cars (RacerTraffic-v0: --track v4 --traffic 200 --sprites)", minimum=0,
+                       maximum=10_000)  # the game has 200
     sprites: bool = arg(False, "roadside sprites (trees, billboards) that end an episode when hit")
     reward: str = arg("R2", "reward: R1 (eq. 8), R2 (eq. 9) or another of sim.rewards.REWARDS")
     action_set: str = arg("3", "actions: 3 (faster + left/right/straight) or 9 (every key)",

@@ -167,16 +167,14 @@ def parse_settings(args_class, make_network, argv=None):
                 raise ValueError(f"checkpoint {args.eval!r} holds settings that cannot be used: "
                                  f"{error}") from None
             check_weights_fit(make_network, args, weights, args.eval)
-        elif args.resume:
-            args = resume_args(args_class, args, given)
-        check_memory(args)
+        else:
+            if args.resume:
+                args = resume_args(args_class, args, given)
+            check_memory(args)
         check_outputs(args)
     except ValueError as error:
         parser.error(str(error))
     return args, weights
-
-
-MAX_TRAFFIC = 10_000  # cars; the game has 200, RacerTraffic-v0 too
 
 
 def validate(args):
@@ -210,8 +208,6 @@ def validate(args):
         if getattr(args, name) + args.episodes > 2**32:
             raise ValueError(f"--{flag(name)} must be below 2**32 - --episodes "
                              f"({2**32 - args.episodes}), got {getattr(args, name)}")
-    if args.traffic > MAX_TRAFFIC:
-        raise ValueError(f"--traffic must be at most {MAX_TRAFFIC} cars, got {args.traffic}")
     if args.batch_size > args.replay_size:
         raise ValueError(f"--batch-size {args.batch_size} is larger than --replay-size "
                          f"{args.replay_size}")
