@@ -117,19 +117,36 @@ def test_resume_to_fewer_steps_than_done_is_refused(finished):
     assert result.returncode == 2 and "step 240" in result.stderr
 
 
+def metrics_rows_written(run):
+    path = run / "metrics.csv"
+    return max(0, len(path.read_text().splitlines()) - 1) if path.is_file() else 0
+
+
 def test_kills_at_random_moments_lose_nothing(dqn, finished, tmp_path):
-    """SIGKILL and SIGTERM at seeded random moments, some right after a resume, then --resume
-    until the run is done: its metrics, evaluations and weights equal the uninterrupted run's."""
+    """SIGKILL or SIGTERM (seeded choice) at four moments: mid-run once a third and two thirds
+    of the episodes are logged, plus a seeded random delay, and right after a resume (0.5-2 s
+    into the process). Moments follow the run's progress, not the clock, so every kill lands
+    while the run is going on any machine. Then --resume until done: the metrics, evaluations
+    and weights equal the uninterrupted run's."""
     rng = random.Random(7)
     run = tmp_path / "killed"
     command = [sys.executable, "dqn_racer.py", *TINY, "--total-steps", "240",
                "--runs-dir", str(tmp_path), "--run-name", "killed"]
+    episodes = len(rows(finished, "metrics.csv"))
+    plan = [("rows", episodes // 3), ("start", None), ("rows", 2 * episodes // 3), ("start", None)]
     kills = 0
-    for attempt in range(12):
+    for attempt in range(len(plan) + 3):
         process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL,
                                    stderr=subprocess.PIPE, text=True)
-        if kills < 4:
-            time.sleep(rng.uniform(3.0, 7.0) if kills % 2 == 0 else rng.uniform(0.5, 3.0))
+        if kills < len(plan):
+            moment, rows_needed = plan[kills]
+            if moment == "start":
+                time.sleep(rng.uniform(0.5, 2.0))
+            else:
+                while metrics_rows_written(run) < rows_needed and process.poll() is None:
+                    time.sleep(0.02)
+                time.sleep(rng.uniform(0.0, 0.3))
+            assert process.poll() is None, f"the run ended before kill {kills + 1} could land"
             process.send_signal(rng.choice([signal.SIGKILL, signal.SIGTERM]))
         _, err = process.communicate(timeout=300)
         if process.returncode == 0:
@@ -138,7 +155,7 @@ def test_kills_at_random_moments_lose_nothing(dqn, finished, tmp_path):
         assert process.returncode in (-signal.SIGKILL, 143, -signal.SIGTERM), err
         if (run / "config.json").is_file():
             command = [sys.executable, "dqn_racer.py", "--resume", str(run)]
-    assert process.returncode == 0 and kills >= 2, f"{kills} kills; {err}"
+    assert process.returncode == 0 and kills == len(plan), f"{kills} kills; {err}"
     assert rows(run, "metrics.csv") == rows(finished, "metrics.csv")
     assert rows(run, "evaluations.csv") == rows(finished, "evaluations.csv")
     for name in ("last.pt", "best.pt"):
