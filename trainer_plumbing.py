@@ -37,6 +37,9 @@ NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history")
 WORLD_KEYS = ("track", "track_seed", "traffic", "sprites", "x_bound", "bug", "mystery_seed")
 # Settings that may change when a run is resumed.
 RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_every", "tensorboard")
+# Settings that Args gained after runs had started, each with the value that reproduces how a
+# run without it trained: such a run resumes with that value (saved_settings).
+ADDED_SETTINGS = {"target_tau": 0.0, "adam_eps": 1e-8}
 FORMAT_VERSION = 2  # of the weights and resume files; version 1 (pickle) is refused
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shells report it
 
@@ -296,7 +299,7 @@ def resume_args(args_class, args, given):
     config_path = os.path.join(args.resume, "config.json")
     if not os.path.isfile(config_path):
         raise ValueError(f"--resume {args.resume!r}: no run there (config.json is missing)")
-    saved = read_json(config_path)
+    saved = saved_settings(read_json(config_path))
     differ = sorted(set(saved) ^ {f.name for f in dataclasses.fields(args_class)})
     if differ:
         raise ValueError(f"--resume {args.resume!r}: its config.json comes from another version "
@@ -316,6 +319,11 @@ def resume_args(args_class, args, given):
         raise ValueError(f"--resume {args.resume!r}: resume.state is the old pickle format, which "
                          f"can run code when loaded and is no longer read; start a new run")
     return args
+
+
+def saved_settings(config):
+    """A run's config.json as today's settings: those added since it started get ADDED_SETTINGS."""
+    return {**ADDED_SETTINGS, **config}
 
 
 def read_json(path):

@@ -92,8 +92,8 @@ def sb3_dqn(args):
     SB3 has them. What differs: SB3's DQN has no Double DQN (its target is max_a Q^(s', a), one
     forward pass fewer per update), it always clips the gradient norm (inf here: a no-op that
     still computes the norm), it counts the target period in env steps (ours in updates, so
-    ours x train_frequency), it stores s and s' apart in its own replay, and it moves the
-    channels first with VecTransposeImage."""
+    ours x train_frequency; with --target-tau both average after every update), it stores s
+    and s' apart in its own replay, and it moves the channels first with VecTransposeImage."""
     import gymnasium as gym
     from stable_baselines3 import DQN
 
@@ -103,10 +103,13 @@ def sb3_dqn(args):
         "CnnPolicy", gym.make(env.spec, start_position="random"), seed=args.seed, device="cpu",
         buffer_size=args.replay_size, learning_starts=args.learning_starts,
         train_freq=args.train_frequency, gradient_steps=1, batch_size=args.batch_size,
-        target_update_interval=args.target_period * args.train_frequency, gamma=args.gamma,
+        target_update_interval=(args.train_frequency if args.target_tau
+                                else args.target_period * args.train_frequency),
+        tau=args.target_tau or 1.0, gamma=args.gamma,
         learning_rate=args.learning_rate, max_grad_norm=float("inf"),
         exploration_initial_eps=args.eps_end, exploration_final_eps=args.eps_end,
-        policy_kwargs={"optimizer_class": torch.optim.Adam, "normalize_images": True})
+        policy_kwargs={"optimizer_class": torch.optim.Adam, "normalize_images": True,
+                       "optimizer_kwargs": {"eps": args.adam_eps}})
 
 
 def sb3_steps_per_second(args):

@@ -39,12 +39,10 @@ def arg(default, help, choices=None, above=None, minimum=None, maximum=None):
 
 @dataclass
 class Args:
-    """All settings of a run. The defaults are the paper's best configuration (reward R2, 3
-    actions, RGB, history 1, lr 1e-4) with Double DQN and the true Huber loss on Racer-v0, and a
-    few measured changes for a 150,000-step run on a CPU. `--preset paper` sets the paper's own
-    values; tutorial.md section 11 lists each difference with its reason and evidence, and
-    results/README.md holds the runs behind them.
-    """
+    """All settings of a run. Defaults: the paper's best configuration (R2, 3 actions, RGB,
+    history 1, lr 1e-4) with Double DQN and the true Huber loss on Racer-v0, and a few measured
+    changes for 150,000 steps on a CPU; `--preset paper` sets the paper's values. tutorial.md
+    section 11 lists each difference with its evidence (runs in results/README.md)."""
 
     # the run
     run_name: str = arg("", "folder runs/<name> of the run; empty: racer_s<seed>_<time>")
@@ -99,11 +97,14 @@ class Args:
                                minimum=0)
     train_frequency: int = arg(4, "one gradient update every this many agent steps", above=0)
     target_period: int = arg(250, "copy the online net to the target net every C updates", above=0)
+    target_tau: float = arg(0.0, "Polyak target: Q^ <- tau Q + (1-tau) Q^ every update instead "
+                            "of copies (0: copies)", minimum=0, maximum=1)
     eps_start: float = arg(1.0, "exploration epsilon at step 0", minimum=0, maximum=1)
     eps_end: float = arg(0.01, "final exploration epsilon", minimum=0, maximum=1)
     eps_decay_steps: int = arg(50_000, "agent steps over which epsilon falls linearly", above=0)
     optimizer: str = arg("adam", "update rule", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)", above=0)
+    adam_eps: float = arg(1e-8, "Adam epsilon (torch's 1e-8; Rainbow's 1.5e-4)", above=0)
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay", minimum=0, maximum=1)
     rms_momentum: float = arg(0.95, "RMSProp momentum", minimum=0, maximum=1)
     rms_eps: float = arg(0.1, "RMSProp epsilon, outside the sqrt (make_optimizer)", minimum=0)
@@ -129,9 +130,8 @@ class QNetwork(nn.Module):
     """conv 8x8/4 x32 - conv 4x4/2 x64 - conv 3x3/1 x64 - fc 512 - one Q-value per action.
 
     Input: uint8 states (B, H, W, history*C), channels last like the env's frames, scaled to
-    [0, 1] here. The original fed raw 0-255 values into weights of std 0.1 (original_game.md
-    B16.5); we use PyTorch's default initialisation on scaled inputs.
-    """
+    [0, 1] here (the original fed raw 0-255 values into weights of std 0.1, original_game.md
+    B16.5); PyTorch's default initialisation."""
 
     def __init__(self, in_channels, n_actions, obs_size=84):
         super().__init__()
@@ -245,7 +245,6 @@ class UniformReplay:
 
     def update_priorities(self, ids, priorities):
         """Uniform replay has no priorities."""
-
 
 
 class FrameStack:
@@ -419,16 +418,22 @@ def learn(q_net, target_net, optimizer, batch, args, device):
                               'lines.')
 
 
-def make_optimizer(args, params):
-    """Adam (the default, torch's betas and eps), RMSProp as in the paper, or Adagrad.
+@torch.no_grad()
+def polyak_update(target_net, q_net, tau):
+    """Q^ <- tau Q + (1 - tau) Q^ weight by weight: Q^ trails Q by about 1/tau updates."""
+    for target, online in zip(target_net.parameters(), q_net.parameters()):
+        target.lerp_(online, tau)
 
-    torch's RMSprop divides by sqrt(mean square) + eps, the paper's TensorFlow by sqrt(mean
-    square + 0.01) >= 0.1: eps 0.1 keeps torch's >= 0.1 too, within sqrt(2) of TensorFlow's."""
+
+def make_optimizer(args, params):
+    """Adam (the default), RMSProp as in the paper, or Adagrad. torch's RMSprop divides by
+    sqrt(mean square) + eps, the paper's TensorFlow by sqrt(mean square + 0.01) >= 0.1: eps 0.1
+    keeps torch's >= 0.1 too, within sqrt(2) of TensorFlow's."""
     if args.optimizer == "rmsprop":
         return torch.optim.RMSprop(params, lr=args.learning_rate, alpha=args.rms_alpha,
                                    momentum=args.rms_momentum, eps=args.rms_eps)
     if args.optimizer == "adam":
-        return torch.optim.Adam(params, lr=args.learning_rate)
+        return torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps)
     return torch.optim.Adagrad(params, lr=args.learning_rate)
 
 
@@ -524,8 +529,10 @@ def train(args):
                 state.episode_losses.append(stats.loss)
                 state.episode_qs.append(stats.mean_q)
                 state.updates += 1
-                # every C updates the target net Q^ becomes a copy of the online net
-                if state.updates % args.target_period == 0:
+                # the target net Q^: a copy of the online net every C updates, or an average
+                if args.target_tau > 0:
+                    polyak_update(state.target_net, state.q_net, args.target_tau)
+                elif state.updates % args.target_period == 0:
                     state.target_net.load_state_dict(state.q_net.state_dict())
             if args.prioritized and state.step % args.per_sort_every == 0:
                 state.replay.heap.sort()
@@ -554,9 +561,8 @@ def greedy_policy(q_net, device):
 
 
 def greedy_evaluation(q_net, args, device, gif=""):
-    """During training: the paper's test and the diverse one, with the online net on seeds
-    args.eval_seed...; their totals (with gif: the first diverse episode, drawn into that file).
-    Own env and seeds, no global RNG: the run goes on unchanged."""
+    """During training: the totals of the paper's test and the diverse one (gif: the first diverse
+    episode only, drawn), own env, seeds from args.eval_seed, no global RNG: the run goes on."""
     eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif=gif,
                                     episodes=1 if gif else args.episodes)
     return {starts: drive_episodes(dataclasses.replace(eval_args, eval_starts=starts),
@@ -575,10 +581,9 @@ def evaluation_start(eval_starts, seed):
 
 
 def drive_episodes(args, policy, label, quiet=False):
-    """Drive args.episodes episodes from the starts of args.eval_starts and random_start_steps
-    random actions until a crash or args.eval_laps laps; print and return the results.
-    policy(state, env) -> (action, Q-values or None) serves the trained agent, its evaluations
-    during training and the baselines of experiments/baselines.py; quiet prints nothing."""
+    """Drive args.episodes episodes from args.eval_starts after random_start_steps random actions
+    to a crash or args.eval_laps laps; print (unless quiet) and return the results. policy(state,
+    env) -> (action, Q-values or None): the agent, its evaluations or experiments/baselines.py."""
     env = make_env(args, render_mode="rgb_array" if args.gif else None, max_laps=args.eval_laps)
     stack = FrameStack(args.history)
     episodes, gif_frames = [], []

@@ -246,7 +246,7 @@ def distinct_trials(sweeps):
         config = os.path.join(folder, "config.json")
         if os.path.isfile(config):
             with open(config) as f:
-                saved = json.load(f)
+                saved = dqn_racer.plumbing.saved_settings(json.load(f))
             differ = differences(trial.settings, saved)
             if differ:
                 key = differ[0]

@@ -154,6 +154,27 @@ def test_network_scales_uint8_inputs_to_unit_range(dqn):
     assert torch.allclose(net(white), expected), "the network must divide uint8 pixels by 255"
 
 
+def test_polyak_update_known_values(dqn):
+    """Target weights 0, online weights 1: after one update with tau 0.25 every target weight is
+    0.25, after two 1 - 0.75**2 = 0.4375; the online net is untouched."""
+    online, target = dqn.QNetwork(1, 2, 36), dqn.QNetwork(1, 2, 36)
+    with torch.no_grad():
+        for p_online, p_target in zip(online.parameters(), target.parameters()):
+            p_online.fill_(1.0)
+            p_target.fill_(0.0)
+    dqn.polyak_update(target, online, 0.25)
+    assert all(torch.all(p == 0.25) for p in target.parameters())
+    dqn.polyak_update(target, online, 0.25)
+    assert all(torch.allclose(p, torch.tensor(0.4375)) for p in target.parameters())
+    assert all(torch.all(p == 1.0) for p in online.parameters())
+
+
+def test_adam_takes_its_epsilon_from_the_settings(dqn):
+    args = dqn.Args(optimizer="adam", adam_eps=1.5e-4)
+    optimizer = dqn.make_optimizer(args, dqn.QNetwork(1, 2, 36).parameters())
+    assert optimizer.param_groups[0]["eps"] == 1.5e-4
+
+
 def test_learn_step_moves_q_toward_target(dqn):
     """One RMSProp step on a batch whose target is known lowers the TD error."""
     torch.manual_seed(0)

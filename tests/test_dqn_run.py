@@ -88,6 +88,32 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
         "the evaluations during training, and so best.pt, must survive a resume unchanged")
 
 
+def test_a_run_from_before_the_added_settings_resumes_as_it_trained(dqn, tmp_path, smoke_run):
+    """A config.json written before Args had target_tau and adam_eps: the run resumes with the
+    values it trained with (hard target copies, torch's Adam eps) and ends as the smoke run."""
+    train(dqn, tmp_path, "old", "--total-steps", "150", "--checkpoint-every", "150")
+    config_path = tmp_path / "old" / "config.json"
+    config = json.loads(config_path.read_text())
+    for key in plumbing.ADDED_SETTINGS:
+        del config[key]
+    config_path.write_text(json.dumps(config))
+    dqn.main(["--resume", str(tmp_path / "old"), "--total-steps", "300"])
+    assert metrics_rows(tmp_path / "old") == metrics_rows(smoke_run[0] / "smoke")
+    assert same_weights(dqn, tmp_path / "old" / "last.pt", smoke_run[0] / "smoke" / "last.pt")
+
+
+def test_polyak_tau_1_is_a_copy_after_every_update(dqn, tmp_path):
+    """Q^ <- 1 Q + 0 Q^ after each update is the hard copy with C = 1: the same run, bit for bit;
+    a small tau is another run."""
+    copies = train(dqn, tmp_path, "copies", "--total-steps", "300", "--target-period", "1")
+    polyak = train(dqn, tmp_path, "polyak", "--total-steps", "300", "--target-tau", "1")
+    assert copies["updates"] == polyak["updates"] == 50
+    assert metrics_rows(tmp_path / "copies") == metrics_rows(tmp_path / "polyak")
+    assert same_weights(dqn, tmp_path / "copies" / "last.pt", tmp_path / "polyak" / "last.pt")
+    train(dqn, tmp_path, "slow", "--total-steps", "300", "--target-tau", "0.01")
+    assert not same_weights(dqn, tmp_path / "copies" / "last.pt", tmp_path / "slow" / "last.pt")
+
+
 def test_mixed_starts_alternate_and_resume_exactly(dqn, tmp_path):
     """--train-start mixed: resumed mid-episode, the env replays that episode from the start the
     episode had (here a random one), so the run is the same as an uninterrupted one."""

@@ -14,6 +14,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+import dqn_racer  # noqa: E402
 import sweep  # noqa: E402
 
 TINY = """\
@@ -200,6 +201,22 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path, capsys):
     (folder / "config.json").write_text(json.dumps({**trial.settings, "learning_rate": 1e-4}))
     assert sweep.main([spec, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
     assert "was run with --learning-rate 0.0001, the sweep asks 0.001" in capsys.readouterr().err
+
+
+def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_path, capsys):
+    """A config.json written before Args had target_tau (Polyak averaging) holds no such key: the
+    run trained with hard copies, so it is the trial of tau 0 and not of any other tau."""
+    spec = write(tmp_path, "tiny.toml", TINY)
+    folder = tmp_path / "tiny" / "a_s1"
+    folder.mkdir(parents=True)
+    trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
+    old = {key: value for key, value in trial.settings.items()
+           if key not in dqn_racer.plumbing.ADDED_SETTINGS}
+    (folder / "config.json").write_text(json.dumps(old))
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
+    polyak = write(tmp_path, "tiny.toml", TINY.replace('a = ""', 'a = "--target-tau 0.01"'))
+    assert sweep.main([polyak, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
+    assert "was run with --target-tau 0.0, the sweep asks 0.01" in capsys.readouterr().err
 
 
 def test_next_step_after_an_attempt():
