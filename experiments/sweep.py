@@ -27,12 +27,14 @@ import ctypes
 import dataclasses
 import glob
 import json
+import math
 import os
 import pathlib
 import re
 import shlex
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -574,6 +576,54 @@ def summary_table(sweep, done):
     return lines
 
 
+def time_to_drive(rows, column, needed):
+    """The step of the first evaluation in which `needed` or more episodes drove a full lap
+    (column: episodes_with_a_lap or diverse_episodes_with_a_lap); None if none did."""
+    return next((int(row["step"]) for row in rows if row.get(column, "") != ""
+                 and int(row[column]) >= needed), None)
+
+
+def evaluations_reaching(rows, column, needed, after):
+    """(how many, of how many) evaluations after step `after` had `needed` or more laps."""
+    later = [int(row[column]) for row in rows
+             if int(row["step"]) > after and row.get(column, "") != ""]
+    return sum(value >= needed for value in later), len(later)
+
+
+def driving_table(sweep, done, after=100_000):
+    """Lines of text: per variant and starts, each finished trial's time to drive (steps to the
+    first evaluation with a full lap in 8/10 of its episodes), the evaluations after `after`
+    that reach 8/10, and the laps of its last evaluation."""
+    lines = [f"{sweep.name}: time to drive = first evaluation with a full lap in >= 80% of its "
+             f"episodes; per seed, finished trials"]
+    table = [["variant", "starts", "time to drive: median (per seed)",
+              f"after {after:,}: >= 80%", "last: episodes with a lap"]]
+    for variant in dict.fromkeys(trial.variant for trial in sweep.trials):
+        trials = [t for t in sweep.trials if t.variant == variant and t in done]
+        for starts, column in (("diverse", "diverse_episodes_with_a_lap"),
+                               ("line", "episodes_with_a_lap")):
+            runs = [(t, read_evaluations(t)) for t in trials]
+            runs = [(t, rows) for t, rows in runs if rows and rows[-1].get(column, "") != ""]
+            if not runs:
+                continue
+            needed = [math.ceil(0.8 * t.settings["episodes"]) for t, _ in runs]
+            steps = [time_to_drive(rows, column, n) for (_, rows), n in zip(runs, needed)]
+            # a seed that never drove counts as later than any that did
+            median = statistics.median(math.inf if step is None else step for step in steps)
+            reach = [evaluations_reaching(rows, column, n, after)
+                     for (_, rows), n in zip(runs, needed)]
+            hits, total = sum(r[0] for r in reach), sum(r[1] for r in reach)
+            table.append([
+                variant, starts,
+                f"{'never' if math.isinf(median) else f'{median:,.0f}'} ("
+                + ", ".join("never" if s is None else f"{s:,}" for s in steps) + ")",
+                f"{hits}/{total} (" + ", ".join(f"{h}/{n}" for h, n in reach) + ")",
+                ", ".join(f"{rows[-1][column]}/{t.settings['episodes']}" for t, rows in runs)])
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    return lines + ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
+                    for row in table]
+
+
 def draw_figure(sweep, figure, out_dir, done):
     """Draw one [[figures]] entry with plot_runs.py (groups) or eval_checkpoints.py
     (evaluations); a string saying why not where it cannot be drawn yet."""
@@ -628,7 +678,7 @@ def collect(sweeps, out_dir, say=print):
             why_not = draw_figure(sweep, figure, folder, done)
             if why_not:
                 say(why_not)
-        for line in summary_table(sweep, done):
+        for line in [*summary_table(sweep, done), *driving_table(sweep, done)]:
             say(line)
 
 

@@ -271,3 +271,29 @@ def test_a_stop_file_stops_only_the_sweep_that_wrote_it(tmp_path):
     stop.write_text("this sweep")
     assert sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, "this sweep") is None
     assert not (tmp_path / "sweep.log").exists()  # no trainer was started
+
+
+def test_driving_table_known_answers(tmp_path):
+    """Time to drive is the first evaluation with a full lap in >= 8 of 10 episodes; a seed that
+    never drives counts as later than any that does (median of 80k, 90k, 120k and never: the
+    mean of 90k and 120k); 'after 100,000' counts the evaluations past it that reach 8/10."""
+    spec = write(tmp_path, "drive.toml", 'seeds = [1, 2, 3, 4]\nflags = "--episodes 10"\n'
+                                         '[variants]\nbase = ""\n')
+    loaded = sweep.load_sweep(spec, str(tmp_path))
+    laps = {1: [5, 8, 9, 7, 8], 2: [9, 3, 7, 6, 2], 3: [2, 4, 6, 7, 9], 4: [1, 2, 3, 4, 5]}
+    for trial in loaded.trials:  # diverse laps at steps 80k-120k; from the line always 10
+        os.makedirs(trial.folder)
+        with open(os.path.join(trial.folder, "evaluations.csv"), "w", newline="") as f:
+            writer = csv.DictWriter(f, ["step", "episodes_with_a_lap",
+                                        "diverse_episodes_with_a_lap"])
+            writer.writeheader()
+            for step, value in zip(range(80_000, 130_000, 10_000), laps[trial.seed]):
+                writer.writerow({"step": step, "episodes_with_a_lap": 10,
+                                 "diverse_episodes_with_a_lap": value})
+    lines = sweep.driving_table(loaded, set(loaded.trials))
+    diverse = next(line for line in lines if " diverse " in line)
+    line = next(line for line in lines if " line " in line)
+    assert "105,000 (90,000, 80,000, 120,000, never)" in diverse
+    assert "2/8 (1/2, 0/2, 1/2, 0/2)" in diverse and "8/10, 2/10, 9/10, 5/10" in diverse
+    assert "80,000 (80,000, 80,000, 80,000, 80,000)" in line and "8/8" in line
+    assert len(sweep.driving_table(loaded, set())) == 2, "unfinished trials: a header, no rows"
