@@ -553,6 +553,43 @@ def write_table(sweep, path):
     return rows
 
 
+TRIAL_COLUMNS = ("sweep", "variant", "seed", "finished", "step", "resumed_at_steps", "attempts",
+                 "last_attempt_minutes", "peak_rss_mb", "learning_steps_per_second")
+
+
+def trial_record(sweep, trial, done):
+    """One row of the trials table: how far the trial got, the steps at which it was resumed
+    (from its summary.json), its attempts (sweep.log) and the last attempt's time and memory."""
+    try:
+        with open(os.path.join(trial.folder, "summary.json")) as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        summary = {}
+    try:
+        with open(os.path.join(trial.folder, LOG)) as f:
+            attempts = sum(line.startswith("== attempt ") for line in f)
+    except OSError:
+        attempts = 0
+    wall = summary.get("wall_seconds")
+    return {"sweep": sweep.name, "variant": trial.variant, "seed": trial.seed,
+            "finished": trial in done, "step": summary.get("step", ""),
+            "resumed_at_steps": " ".join(map(str, summary.get("resumed_at_steps", []))),
+            "attempts": attempts,
+            "last_attempt_minutes": "" if wall is None else f"{wall / 60:.1f}",
+            "peak_rss_mb": summary.get("peak_rss_mb", ""),
+            "learning_steps_per_second": summary.get("learning_steps_per_second", "")}
+
+
+def write_trials(sweep, done, path):
+    """The trials table (TRIAL_COLUMNS) as CSV; returns its rows."""
+    rows = [trial_record(sweep, trial, done) for trial in sweep.trials]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, TRIAL_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
 def summary_table(sweep, done):
     """Lines of text: per variant, the last evaluation of each finished trial, as the mean over
     seeds (lowest-highest) of each summary column."""
@@ -666,7 +703,7 @@ def draw_figure(sweep, figure, out_dir, done):
 
 
 def collect(sweeps, out_dir, say=print):
-    """For each sweep: the evaluations table, the figures, the summary table."""
+    """For each sweep: the evaluations and trials tables, the figures, the summary tables."""
     for sweep in sweeps:
         done = {trial for trial in sweep.trials
                 if finished(trial.folder, trial.settings["total_steps"])}
@@ -674,6 +711,10 @@ def collect(sweeps, out_dir, say=print):
         table = os.path.join(folder, f"{sweep.name}_evaluations.csv")
         rows = write_table(sweep, table)
         say(f"wrote {table} ({len(rows)} evaluations of {len(sweep.trials)} trials)")
+        trials = write_trials(sweep, done, os.path.join(folder, f"{sweep.name}_trials.csv"))
+        resumed = [f"{row['variant']}_s{row['seed']} at {row['resumed_at_steps']}"
+                   for row in trials if row["resumed_at_steps"]]
+        say(f"{sweep.name}: resumed trials (steps): {', '.join(resumed) or 'none'}")
         for figure in sweep.figures:
             why_not = draw_figure(sweep, figure, folder, done)
             if why_not:

@@ -109,6 +109,17 @@ def test_tiny_sweep_survives_a_killed_trial_and_then_does_no_work(tmp_path, loca
     assert "== exit -9" in log and "== attempt 2" in log
     assert "--resume " + str(runs / "tiny" / "b_s2") in log.split("== attempt 2")[1]
 
+    # the trials table says which trial was resumed, at which step, after how many attempts
+    with open(runs / "tiny" / "tiny_trials.csv", newline="") as f:
+        trials = {(row["variant"], row["seed"]): row for row in csv.DictReader(f)}
+    resumed_at = json.loads((runs / "tiny" / "b_s2" / "summary.json").read_text())[
+        "resumed_at_steps"]
+    assert resumed_at and trials["b", "2"]["resumed_at_steps"] == " ".join(map(str, resumed_at))
+    assert trials["b", "2"]["attempts"] == "2" and trials["b", "2"]["finished"] == "True"
+    assert all(row["resumed_at_steps"] == "" and row["attempts"] == "1"
+               for key, row in trials.items() if key != ("b", "2"))
+    assert f"tiny: resumed trials (steps): b_s2 at {' '.join(map(str, resumed_at))}" in out
+
     with open(runs / "tiny" / "tiny_evaluations.csv", newline="") as f:
         table = list(csv.DictReader(f))
     assert list(table[0])[:4] == ["sweep", "variant", "seed", "step"]
