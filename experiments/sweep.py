@@ -607,10 +607,7 @@ def summary_table(sweep, done):
             cells.append(f"{sum(values) / len(values):.3g} ({min(values):.3g}-{max(values):.3g})"
                          if values else "-")
         table.append(cells)
-    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
-    lines += ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
-              for row in table]
-    return lines
+    return lines + aligned(table)
 
 
 def time_to_drive(rows, column, needed):
@@ -627,38 +624,44 @@ def evaluations_reaching(rows, column, needed, after):
     return sum(value >= needed for value in later), len(later)
 
 
+def driving_row(variant, starts, column, runs, after):
+    """One row of the driving table for (trial, evaluation rows) pairs of one variant."""
+    needed = [math.ceil(0.8 * trial.settings["episodes"]) for trial, _ in runs]
+    steps = [time_to_drive(rows, column, n) for (_, rows), n in zip(runs, needed)]
+    # a seed that never drove counts as later than any that did
+    median = statistics.median(math.inf if step is None else step for step in steps)
+    reach = [evaluations_reaching(rows, column, n, after) for (_, rows), n in zip(runs, needed)]
+    hits, total = sum(h for h, _ in reach), sum(n for _, n in reach)
+    per_seed = ", ".join("never" if step is None else f"{step:,}" for step in steps)
+    return [variant, starts,
+            f"{'never' if math.isinf(median) else f'{median:,.0f}'} ({per_seed})",
+            f"{hits}/{total} (" + ", ".join(f"{h}/{n}" for h, n in reach) + ")",
+            ", ".join(f"{rows[-1][column]}/{trial.settings['episodes']}" for trial, rows in runs)]
+
+
 def driving_table(sweep, done, after=100_000):
     """Lines of text: per variant and starts, each finished trial's time to drive (steps to the
-    first evaluation with a full lap in 8/10 of its episodes), the evaluations after `after`
-    that reach 8/10, and the laps of its last evaluation."""
-    lines = [f"{sweep.name}: time to drive = first evaluation with a full lap in >= 80% of its "
-             f"episodes; per seed, finished trials"]
+    first evaluation with a full lap in 80% of its episodes), the evaluations after `after`
+    that reach 80%, and the laps of its last evaluation."""
     table = [["variant", "starts", "time to drive: median (per seed)",
               f"after {after:,}: >= 80%", "last: episodes with a lap"]]
     for variant in dict.fromkeys(trial.variant for trial in sweep.trials):
-        trials = [t for t in sweep.trials if t.variant == variant and t in done]
+        runs = [(t, read_evaluations(t)) for t in sweep.trials
+                if t.variant == variant and t in done]
         for starts, column in (("diverse", "diverse_episodes_with_a_lap"),
                                ("line", "episodes_with_a_lap")):
-            runs = [(t, read_evaluations(t)) for t in trials]
-            runs = [(t, rows) for t, rows in runs if rows and rows[-1].get(column, "") != ""]
-            if not runs:
-                continue
-            needed = [math.ceil(0.8 * t.settings["episodes"]) for t, _ in runs]
-            steps = [time_to_drive(rows, column, n) for (_, rows), n in zip(runs, needed)]
-            # a seed that never drove counts as later than any that did
-            median = statistics.median(math.inf if step is None else step for step in steps)
-            reach = [evaluations_reaching(rows, column, n, after)
-                     for (_, rows), n in zip(runs, needed)]
-            hits, total = sum(r[0] for r in reach), sum(r[1] for r in reach)
-            table.append([
-                variant, starts,
-                f"{'never' if math.isinf(median) else f'{median:,.0f}'} ("
-                + ", ".join("never" if s is None else f"{s:,}" for s in steps) + ")",
-                f"{hits}/{total} (" + ", ".join(f"{h}/{n}" for h, n in reach) + ")",
-                ", ".join(f"{rows[-1][column]}/{t.settings['episodes']}" for t, rows in runs)])
+            have = [(t, rows) for t, rows in runs if rows and rows[-1].get(column, "") != ""]
+            if have:
+                table.append(driving_row(variant, starts, column, have, after))
+    return [f"{sweep.name}: time to drive = first evaluation with a full lap in >= 80% of its "
+            f"episodes; per seed, finished trials", *aligned(table)]
+
+
+def aligned(table):
+    """Rows of cells as lines of text, each column as wide as its widest cell."""
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
-    return lines + ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
-                    for row in table]
+    return ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
+            for row in table]
 
 
 def draw_figure(sweep, figure, out_dir, done):
