@@ -263,14 +263,19 @@ def distinct_trials(sweeps):
 # ---------------------------------------------------------------------------------------------
 
 
+def read_summary(folder):
+    """The run's summary.json as a dict ({} while there is none or it cannot be read)."""
+    try:
+        with open(os.path.join(folder, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return {}
+
+
 def finished(folder, total_steps):
     """Whether the run in `folder` trained to the end: summary.json not interrupted, at
     total_steps or more."""
-    try:
-        with open(os.path.join(folder, "summary.json")) as f:
-            summary = json.load(f)
-    except (OSError, ValueError):
-        return False
+    summary = read_summary(folder)
     return summary.get("interrupted") is False and summary.get("step", 0) >= total_steps
 
 
@@ -560,11 +565,7 @@ TRIAL_COLUMNS = ("sweep", "variant", "seed", "finished", "step", "resumed_at_ste
 def trial_record(sweep, trial, done):
     """One row of the trials table: how far the trial got, the steps at which it was resumed
     (from its summary.json), its attempts (sweep.log) and the last attempt's time and memory."""
-    try:
-        with open(os.path.join(trial.folder, "summary.json")) as f:
-            summary = json.load(f)
-    except (OSError, ValueError):
-        summary = {}
+    summary = read_summary(trial.folder)
     try:
         with open(os.path.join(trial.folder, LOG)) as f:
             attempts = sum(line.startswith("== attempt ") for line in f)
