@@ -224,7 +224,7 @@ def validate(args):
         raise ValueError("--device cuda: no CUDA device is available")
     if args.tensorboard:
         try:
-            import torch.utils.tensorboard  # noqa: F401
+            from torch.utils import tensorboard  # noqa: F401 (binds no local 'torch')
         except ImportError:
             raise ValueError("--tensorboard needs the tensorboard package "
                              "(pip install tensorboard)") from None

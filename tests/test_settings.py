@@ -76,3 +76,12 @@ def test_runs_dir_that_is_a_file_is_refused(tmp_path):
                             cwd=plumbing.__file__.rsplit("/", 1)[0])
     assert result.returncode == 2 and "--runs-dir" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_device_cuda_without_a_cuda_device_names_the_flag(dqn, monkeypatch, capsys):
+    """On a CPU-only laptop, --device cuda is a clear error, not a crash inside the checks."""
+    monkeypatch.setattr(plumbing.torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit) as stop:
+        parse(dqn, ["--device", "cuda"])
+    assert stop.value.code == 2
+    assert "--device cuda: no CUDA device" in capsys.readouterr().err
