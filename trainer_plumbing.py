@@ -518,6 +518,8 @@ def save_verified(path, kind, content):
 def read_verified(path, kind):
     """The content of a file written by save_verified; ValueError naming the file if it is
     missing, damaged, of another version or kind, or holds anything but tensors and values."""
+    if os.path.isdir(path):
+        raise RunFileError(f"{kind} {path!r} is a folder, not a file")
     if not os.path.isfile(path):
         raise RunFileError(f"{kind} {path!r} does not exist")
     if os.path.getsize(path) == 0:

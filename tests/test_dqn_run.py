@@ -332,6 +332,7 @@ def run_main(dqn, capsys, argv):
     (["--learning-starts", "10"], "--learning-starts"),
     (["--double", "--double-bug"], "--double-bug"),
     (["--eval", "no/such/checkpoint.pt"], "does not exist"),
+    (["--eval", "tests"], "is a folder, not a file"),
     (["--resume", "no/such/run"], "config.json is missing"),
 ])
 def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, message):
