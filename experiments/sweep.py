@@ -405,23 +405,24 @@ def current_step(trial):
 
 class Progress:
     """Trials done, running and failed, and an ETA: the steps left over the summed steps/s of
-    the trials whose metrics.csv moved since the last look (each trial's own speed)."""
+    the running trials (each trial's own speed, from its latest metrics.csv row)."""
 
     def __init__(self, total, done):
         self.total, self.done, self.failed = total, done, 0
-        self.seen = {}
+        self.submitted_at = {}
 
     def watch(self, trial):
-        self.seen[trial] = current_step(trial)[0]
+        self.submitted_at[trial] = current_step(trial)[0]
 
     def line(self, active):
+        # Running = metrics.csv moved since submission. Not "since the last look": a learning
+        # trainer writes a row every 5-15 s, so a look right after another would miss it.
         running, rate, left = 0, 0.0, 0
         for trial in active:
             step, steps_per_second = current_step(trial)
-            if step != self.seen.get(trial):
+            if step != self.submitted_at.get(trial, 0):
                 running += 1
                 rate += steps_per_second
-            self.seen[trial] = step
             left += max(trial.settings["total_steps"] - step, 0)
         eta = f"ETA {duration(left / rate)}" if rate > 0 else "no ETA yet"
         return (f"{time.strftime('%H:%M:%S')} {self.done}/{self.total} done, {running} running, "

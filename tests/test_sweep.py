@@ -284,6 +284,33 @@ def test_a_stop_file_stops_only_the_sweep_that_wrote_it(tmp_path):
     assert not (tmp_path / "sweep.log").exists()  # no trainer was started
 
 
+def test_progress_counts_a_trial_running_once_its_metrics_moved_since_submission(tmp_path):
+    """Two looks a second apart, with no new row in between, still see both trainers running;
+    the ETA is all steps left over the running trials' summed steps/s:
+    (1,000 + 3,000 + 4,000 not started) / (10 + 30) = 200 s, 3 min."""
+    spec = write(tmp_path, "progress.toml", 'seeds = [1, 2, 3]\nflags = "--total-steps 4000"\n'
+                                            '[variants]\nbase = ""\n')
+    trials = sweep.load_sweep(spec, str(tmp_path)).trials
+
+    def metrics(trial, step, steps_per_second):
+        os.makedirs(trial.folder, exist_ok=True)
+        with open(os.path.join(trial.folder, "metrics.csv"), "w") as f:
+            f.write(f"step,steps_per_second\n{step},{steps_per_second}\n")
+
+    progress = sweep.Progress(total=3, done=0)
+    metrics(trials[1], 500, 99.0)  # a resumed trial: its old row does not make it running
+    for trial in trials:
+        progress.watch(trial)
+    assert "0 running, 3 starting or waiting" in progress.line(trials)
+    metrics(trials[0], 3000, 10.0)
+    metrics(trials[1], 1000, 30.0)
+    for _ in range(2):
+        line = progress.line(trials)
+        assert "0/3 done, 2 running, 1 starting or waiting, 0 failed" in line, line
+        assert line.endswith("ETA 3 min"), line
+    assert sweep.duration(100) == "2 min" and sweep.duration(3 * 3600 + 61) == "3 h 01 min"
+
+
 def test_driving_table_known_answers(tmp_path):
     """Time to drive is the first evaluation with a full lap in >= 8 of 10 episodes; a seed that
     never drives counts as later than any that does (median of 80k, 90k, 120k and never: the
