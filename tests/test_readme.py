@@ -5,6 +5,8 @@ import pathlib
 import re
 import shlex
 
+import pytest
+
 import trainer_plumbing as plumbing
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -114,10 +116,13 @@ def test_pinned_torch_is_explained():
     assert "torch==2.13.0" in " ".join(bash_lines()) and "`torch==2.13.0` is pinned" in README
 
 
-def test_the_shipped_agent_loads_and_drives(dqn, tmp_path):
-    """The README's first command after the install: checkpoints/racer.pt, weights only, <= 8 MB."""
-    path = ROOT / "checkpoints" / "racer.pt"
-    assert path.stat().st_size <= 8 * 2**20, "the shipped checkpoint must stay <= 8 MB"
+@pytest.mark.parametrize("name", ["racer.pt", "racer_traffic.pt"])
+def test_the_shipped_agents_load_and_drive(dqn, tmp_path, name):
+    """The README's first commands after the install: checkpoints/racer.pt and racer_traffic.pt,
+    weights only, <= 8 MB each."""
+    path = ROOT / "checkpoints" / name
+    assert path.is_file(), f"checkpoints/{name} is shipped and the README drives it"
+    assert path.stat().st_size <= 8 * 2**20, f"checkpoints/{name} must stay <= 8 MB"
     weights, config = plumbing.load_weights(str(path))
     assert set(weights) == set(dqn.make_network(config, dqn.torch.device("cpu")).state_dict())
     gif = tmp_path / "drive.gif"
