@@ -3,6 +3,7 @@
     python experiments/sweep.py experiments/sweeps/fig11.toml --out results
     python experiments/sweep.py experiments/sweeps/*.toml --address auto    # an existing cluster
     python experiments/sweep.py experiments/sweeps/fig11.toml --dry-run     # the plan, no runs
+    python experiments/sweep.py experiments/sweeps/fig11.toml --report      # tables so far
 
 A sweep file (experiments/sweeps/*.toml) holds the trainer flags all its trials share, the
 variants (name -> their own flags), the seeds, each trial's resources and the figures. A trial
@@ -17,7 +18,8 @@ input) is reported at once. Trials of several files that share a folder run once
 At the end it writes <out>/<name>_evaluations.csv (every trial's evaluations.csv rows with sweep,
 variant and seed), draws the file's figures with plot_runs.py or eval_checkpoints.py once their
 trials have finished, and prints the last evaluation of each variant: the mean over its finished
-seeds and the lowest and highest. Exit codes: 0 every trial finished, 1 some failed, 2 a bad
+seeds and the lowest and highest; --report writes the same for the trials finished so far and
+runs nothing (a study stopped part way, or one whose trials ran elsewhere). Exit codes: 0 every trial finished, 1 some failed, 2 a bad
 sweep file (nothing started), 130 stopped (Ctrl-C or SIGTERM; the running trials saved).
 """
 import argparse
@@ -751,9 +753,14 @@ def main(argv=None):
                         help="seconds between progress lines")
     parser.add_argument("--dry-run", action="store_true",
                         help="print each trial's state and command, run nothing")
+    parser.add_argument("--report", action="store_true",
+                        help="write the tables and figures of the trials finished so far, run "
+                             "nothing")
     args = parser.parse_args(argv)
     if args.retries < 0 or args.progress_every <= 0:
         parser.error("--retries must be >= 0 and --progress-every > 0")
+    if args.dry_run and args.report:
+        parser.error("--dry-run and --report: choose one")
     try:
         sweeps = [load_sweep(path, args.runs_dir) for path in args.sweeps]
         trials = distinct_trials(sweeps)
@@ -761,8 +768,8 @@ def main(argv=None):
         print(f"sweep.py: error: {error}", file=sys.stderr)
         return 2
     todo = [trial for trial in trials if not finished(trial.folder, trial.settings["total_steps"])]
-    print(f"{len(trials)} trials: {len(trials) - len(todo)} finished, {len(todo)} to run",
-          flush=True)
+    print(f"{len(trials)} trials: {len(trials) - len(todo)} finished, {len(todo)} "
+          f"{'not finished' if args.report else 'to run'}", flush=True)
     if args.dry_run:
         for trial in trials:
             state = ("finished" if trial not in todo else
@@ -772,7 +779,7 @@ def main(argv=None):
             print(f"{trial.name} {state}: {shlex.join(command)}")
         return 0
     failed = {}
-    if todo:
+    if todo and not args.report:
         failed = run_on_ray(todo, len(trials), args.address, args.retries, args.progress_every,
                             say=lambda text: print(text, flush=True))
         if failed is None:

@@ -335,3 +335,42 @@ def test_driving_table_known_answers(tmp_path):
     assert "2/8 (1/2, 0/2, 1/2, 0/2)" in diverse and "8/10, 2/10, 9/10, 5/10" in diverse
     assert "80,000 (80,000, 80,000, 80,000, 80,000)" in line and "8/8" in line
     assert len(sweep.driving_table(loaded, set())) == 2, "unfinished trials: a header, no rows"
+
+
+def test_report_writes_the_finished_trials_tables_and_runs_nothing(tmp_path, capsys):
+    """--report on a sweep with one finished trial (a at seed 1, written by hand) and three
+    that never started: the tables hold that trial's evaluations, the driving table its time to
+    drive, and no run folder is created for the others."""
+    spec = write(tmp_path, "tiny.toml", TINY)
+    trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
+    os.makedirs(trial.folder)
+    (pathlib.Path(trial.folder) / "summary.json").write_text(
+        json.dumps({"step": 300, "interrupted": False}))
+    with open(os.path.join(trial.folder, "evaluations.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, ["step", "mean_turns_completed", "crashes",
+                                    "episodes_with_a_lap"])
+        writer.writeheader()
+        writer.writerow({"step": 100, "mean_turns_completed": 3.0, "crashes": 1,
+                         "episodes_with_a_lap": 0})
+        writer.writerow({"step": 200, "mean_turns_completed": 40.0, "crashes": 0,
+                         "episodes_with_a_lap": 1})
+    out = tmp_path / "out"
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--out", str(out), "--report"]) == 0
+    printed = capsys.readouterr().out
+    assert "4 trials: 1 finished, 3 not finished" in printed
+    with open(out / "tiny_evaluations.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(row["variant"], row["seed"], row["step"]) for row in rows] == [
+        ("a", "1", "100"), ("a", "1", "200")]
+    line = next(line for line in printed.splitlines() if line.startswith("a ") and " line " in line)
+    assert "200 (200)" in line, line  # one episode: 80% of it is 1 lap, first at step 200
+    assert sorted(os.listdir(tmp_path / "tiny")) == ["a_s1"]
+    assert "tiny.png not drawn: 3 of its trials have not finished" in printed
+
+
+def test_report_and_dry_run_together_are_refused(tmp_path, capsys):
+    spec = write(tmp_path, "tiny.toml", TINY)
+    with pytest.raises(SystemExit) as stopped:
+        sweep.main([spec, "--runs-dir", str(tmp_path), "--report", "--dry-run"])
+    assert stopped.value.code == 2
+    assert "--dry-run and --report: choose one" in capsys.readouterr().err
