@@ -19,8 +19,9 @@ At the end it writes <out>/<name>_evaluations.csv (every trial's evaluations.csv
 variant and seed), draws the file's figures with plot_runs.py or eval_checkpoints.py once their
 trials have finished, and prints the last evaluation of each variant: the mean over its finished
 seeds and the lowest and highest; --report writes the same for the trials finished so far and
-runs nothing (a study stopped part way, or one whose trials ran elsewhere). Exit codes: 0 every trial finished, 1 some failed, 2 a bad
-sweep file (nothing started), 130 stopped (Ctrl-C or SIGTERM; the running trials saved).
+runs nothing (a study stopped part way, or one whose trials ran elsewhere). Exit codes: 0 every
+trial finished, 1 some failed, 2 a bad sweep file (nothing started), 130 stopped (Ctrl-C or
+SIGTERM; the running trials saved).
 """
 import argparse
 import contextlib

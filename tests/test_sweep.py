@@ -362,7 +362,8 @@ def test_report_writes_the_finished_trials_tables_and_runs_nothing(tmp_path, cap
         rows = list(csv.DictReader(f))
     assert [(row["variant"], row["seed"], row["step"]) for row in rows] == [
         ("a", "1", "100"), ("a", "1", "200")]
-    line = next(line for line in printed.splitlines() if line.startswith("a ") and " line " in line)
+    line = next(line for line in printed.splitlines()
+                if line.startswith("a ") and " line " in line)
     assert "200 (200)" in line, line  # one episode: 80% of it is 1 lap, first at step 200
     assert sorted(os.listdir(tmp_path / "tiny")) == ["a_s1"]
     assert "tiny.png not drawn: 3 of its trials have not finished" in printed
