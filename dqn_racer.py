@@ -89,7 +89,7 @@ class Args:
     # the training loop
     replay_size: int = arg(100_000, "replay capacity in transitions (a frame each)", above=0)
     batch_size: int = arg(32, "minibatch size", above=0)
-    learning_starts: int = arg(20_000, "uniformly random steps that fill the replay first",
+    learning_starts: int = arg(5_000, "uniformly random steps that fill the replay first",
                                minimum=0)
     train_frequency: int = arg(4, "one gradient update every this many agent steps", above=0)
     target_period: int = arg(250, "copy the online net to the target net every C updates", above=0)
@@ -97,7 +97,7 @@ class Args:
                             "of copies (0: copies)", minimum=0, maximum=1)
     eps_start: float = arg(1.0, "exploration epsilon at step 0", minimum=0, maximum=1)
     eps_end: float = arg(0.01, "final exploration epsilon", minimum=0, maximum=1)
-    eps_decay_steps: int = arg(50_000, "agent steps over which epsilon falls linearly", above=0)
+    eps_decay_steps: int = arg(25_000, "agent steps over which epsilon falls linearly", above=0)
     optimizer: str = arg("adam", "update rule", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)", above=0)
     adam_eps: float = arg(1e-8, "Adam epsilon (torch's 1e-8; Rainbow's 1.5e-4)", above=0)

@@ -62,15 +62,17 @@ PAPER_SETTINGS = (
      f"{RESULTS}#figures-7-and-8-learning-rates-1e-3-1e-4-1e-5"),
     ("replay_size", 300_000, "100k RGB frames are 2.1 GB: a run fits in 4 GB of memory",
      "BENCHMARKS.md"),
-    ("learning_starts", 50_000, "learning starts sooner; 20k random steps already reach every curve",
-     LESSON),
+    ("learning_starts", 50_000, "learning from step 5,000 with epsilon over 25,000 steps drove "
+     "sooner on 4 of 5 seeds (median 100k against 130k) with better final weights",
+     f"{RESULTS}#learning-sooner-on-five-seeds"),
     ("eps_start", 1.0, "same value", "original_game.md B8"),
     ("eps_end", 0.1, "greedier at the end: exploring at 0.1 ends most episodes within a few "
      "curves", LESSON),
     ("eps_decay_steps", 500_000, "with 500k a 150k-step run explores at 0.73 to its end and the "
-     "replay holds little but the first curves", LESSON),
+     "replay holds little but the first curves; 25k goes with learning from step 5,000",
+     f"{RESULTS}#learning-sooner-on-five-seeds"),
     ("target_period", 10_000, "counted in gradient updates, as the paper's code (40,000 agent "
-     "steps); 250 copies the target about 130 times in 150k steps, 10,000 three times", LESSON),
+     "steps); 250 copies the target about 145 times in 150k steps, 10,000 three times", LESSON),
     ("loss", "paper", "eq. (5) has no 1/2: its gradient jumps from 2 down to 1 where x crosses 1; "
      "Huber's is continuous", "tutorial.md#7-the-loss-eq-5-huber-and-not-quite-huber"),
     ("train_start", "line", "random starts put every curve in the replay from the start",
