@@ -32,14 +32,17 @@ import numpy as np
 import torch
 
 # Settings a checkpoint's network depends on; evaluation and --resume must agree with them.
-NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history")
+NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history", "dueling")
+# Network settings added since checkpoints were first shipped, with the value those meant.
+ADDED_NETWORK_KEYS = {"dueling": False}
 # The world a run trained in (and the silent bug it had): --eval uses them too unless given.
 WORLD_KEYS = ("track", "track_seed", "traffic", "sprites", "x_bound", "bug", "mystery_seed")
 # Settings that may change when a run is resumed.
 RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_every", "tensorboard")
 # Settings that Args gained after runs had started, each with the value that reproduces how a
 # run without it trained: such a run resumes with that value (saved_settings).
-ADDED_SETTINGS = {"target_tau": 0.0, "adam_eps": 1e-8}
+ADDED_SETTINGS = {"target_tau": 0.0, "adam_eps": 1e-8, "n_step": 1, "augment": "none",
+                  **ADDED_NETWORK_KEYS}
 FORMAT_VERSION = 2  # of the weights and resume files; version 1 (pickle) is refused
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shells report it
 
@@ -564,10 +567,11 @@ def load_weights(path):
     content = read_verified(path, "checkpoint")
     if not (isinstance(content, dict) and isinstance(content.get("model"), dict)
             and isinstance(content.get("config"), dict)
-            and all(key in content["config"] for key in NETWORK_KEYS)):
+            and all(key in content["config"] for key in NETWORK_KEYS
+                    if key not in ADDED_NETWORK_KEYS)):
         raise RunFileError(f"checkpoint {path!r} lacks 'model' weights or a 'config' with "
                          f"{', '.join(NETWORK_KEYS)}")
-    return content["model"], content["config"]
+    return content["model"], {**ADDED_NETWORK_KEYS, **content["config"]}
 
 
 def check_weights_fit(make_network, args, weights, path):

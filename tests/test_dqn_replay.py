@@ -189,3 +189,88 @@ def test_prioritized_replay_prefers_large_td_errors(dqn):
     assert counts[17] > 5 * counts[np.arange(capacity) != 17].mean(), (
         "a transition with a large |TD error| must be replayed far more often than the rest")
     assert counts[0] == 0, "slot 0 holds an episode's first frame: it is not a transition"
+
+
+class NStepReference(Reference):
+    """Also keeps each frame's reward, terminated flag and episode, to build n-step targets."""
+
+    def __init__(self, history):
+        super().__init__(history)
+        self.steps, self.episode_frames = {}, {}
+
+    def start(self, k):
+        super().start(k)
+        self.episode_frames[k] = self.current = [k]
+
+    def step(self, k, action, reward, terminated):
+        super().step(k, action, reward, terminated)
+        self.steps[k] = (reward, terminated, self.current)
+        self.current.append(k)
+
+    def expected(self, k, n, gamma, n_added):
+        """(return, discount, terminated, s' frames) by walking the episode one step at a time."""
+        total, j = 0.0, 0
+        frames = self.steps[k][2]
+        while True:
+            reward, terminated, _ = self.steps[k + j]
+            total += gamma ** j * reward
+            if terminated:
+                return total, None, 1.0, None
+            at_end = k + j == frames[-1] or k + j == n_added - 1  # truncated, or the newest
+            if at_end or j == n - 1:
+                reached = frames[:frames.index(k + j) + 1]
+                return total, gamma ** (j + 1), 0.0, stack([frame(f) for f in reached],
+                                                           self.history)
+            j += 1
+
+
+@pytest.mark.parametrize("history, n", [(1, 3), (4, 3), (4, 5), (1, 1)])
+def test_n_step_targets_match_a_step_by_step_walk(dqn, history, n):
+    """Eq. (10) from the ring: the sum stops at a crash (no bootstrap) or at a time limit or the
+    newest frame (bootstrap from the state reached), with the ring wrapping and history 4."""
+    capacity, gamma = 29, 0.9
+    replay = dqn.UniformReplay(capacity, FRAME_SHAPE, history, seed=0, n_step=n, gamma=gamma)
+    reference = NStepReference(history)
+    cases = set()
+
+    def sample_now(n_added):
+        if n_added <= 35:
+            return
+        batch = replay.sample(16)
+        for j in range(16):
+            k = number(batch.states[j][..., -FRAME_SHAPE[-1]:]) + 1
+            total, discount, terminated, s_next = reference.expected(k, n, gamma, n_added)
+            where = f"the transition ending at frame {k} with n = {n} (history {history})"
+            assert batch.rewards[j] == pytest.approx(total, abs=1e-5), (
+                f"{where}: the n-step return must be sum_j gamma^j r_(t+j), stopped at a crash, "
+                f"a time limit or the newest frame")
+            assert batch.terminated[j] == terminated, (
+                f"{where}: terminated must be 1 exactly when a crash ends the window")
+            if not terminated:
+                assert batch.discounts[j] == pytest.approx(discount), (
+                    f"{where}: the bootstrap is discounted by gamma^m after m summed rewards")
+                assert np.array_equal(batch.next_states[j], s_next), (
+                    f"{where}: the bootstrap state must be the state reached after m steps")
+            cases.add("crash" if terminated else "full" if discount == pytest.approx(gamma ** n)
+                      else "cut")
+        assert replay.num_added == n_added
+
+    play(replay, reference, 400, np.random.default_rng(history + n), on_add=sample_now)
+    expected = {"crash", "full", "cut"} if n > 1 else {"crash", "full"}
+    assert cases >= expected, f"the samples must include every kind of window, saw {cases}"
+
+
+def test_n_step_returns_known_answers(dqn):
+    """Hand-computed eq. (10) with gamma 0.5 on three steps of rewards 1, 2, 4."""
+    r = np.array([[1.0, 2.0, 4.0]] * 4, np.float32)
+    terminated = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0], [1, 0, 0]], np.float32)
+    last = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0]], bool)
+    returns, discounts, done, steps = dqn.n_step_returns(r, terminated, last, 0.5)
+    assert returns.tolist() == [1 + 0.5 * 2 + 0.25 * 4, 1 + 0.5 * 2, 1.0, 1.0], (
+        "full window 3; a crash at the second step stops the sum there; a time limit at the "
+        "first step leaves only r_t; a crash at the first step too")
+    assert steps.tolist() == [3, 2, 1, 1] and done.tolist() == [0, 1, 0, 1]
+    assert discounts[[0, 2]].tolist() == [0.125, 0.5], "gamma^m after m rewards"
+    one = dqn.n_step_returns(r[:, :1], terminated[:, :1], last[:, :1], 0.99)
+    assert one[0].tolist() == [1.0] * 4 and one[1] == pytest.approx([0.99] * 4), (
+        "n = 1 is the one-step target of eqs. (3) and (4): r and gamma")
