@@ -387,6 +387,16 @@ def paper_loss(delta, weights=None):
     return (per_sample if weights is None else per_sample * weights).mean()
 
 
+def large_margin_loss(q, demo_actions, margin):
+    """Eq. (12), DQfD's large-margin loss (Hester et al. 2018), per sample (B,):
+    J_E = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = 0 for a = a_E and `margin` otherwise.
+    It is 0 once the demonstrator's action a_E beats every other by at least the margin, so the
+    greedy policy imitates the teacher before the TD values are right. q: (B, A) Q(s, .)."""
+    margins = torch.full_like(q, margin).scatter(1, demo_actions.unsqueeze(1), 0.0)
+    q_demo = q.gather(1, demo_actions.unsqueeze(1)).squeeze(1)
+    return (q + margins).max(dim=1).values - q_demo
+
+
 def linear_epsilon(step, start, end, decay_steps):
     """Exploration rate: linear from `start` at step 0 to `end` at `decay_steps`, then constant.
     The original agent did not clamp it (original_game.md B16.3): below 0 after ~555k steps."""

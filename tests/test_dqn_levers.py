@@ -114,3 +114,16 @@ def test_shifts_are_for_the_update_only(dqn, tmp_path, monkeypatch):
     moved = sum(state.tobytes() not in stored for batch in sampled for state in batch)
     assert moved > 0.5 * sum(len(batch) for batch in sampled), (
         "most sampled states must be shifted (8 of 81 draws are no shift)")
+
+
+def test_large_margin_loss_known_answers(dqn):
+    """Eq. (12) by hand with margin 0.8: max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)."""
+    q = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 2.5], [5.0, 0.0, 0.0], [0.0, 4.0, 1.0]])
+    loss = dqn.large_margin_loss(q, torch.tensor([2, 2, 0, 0]), 0.8)
+    assert loss.tolist() == pytest.approx([0.0, 0.3, 0.0, 4.8]), (
+        "0 where a_E leads by the margin or more; 2.8 - 2.5 where it leads by only 0.5; "
+        "4 + 0.8 - 0 where another action leads")
+    q.requires_grad_(True)
+    dqn.large_margin_loss(q, torch.tensor([2, 2, 0, 0]), 0.8).sum().backward()
+    assert q.grad.tolist() == [[0, 0, 0], [0, 1, -1], [0, 0, 0], [-1, 1, 0]], (
+        "the gradient raises Q(s, a_E) and lowers the action that beats it, nothing else")
