@@ -56,7 +56,7 @@ import trainer_plumbing as plumbing  # noqa: E402
 
 TRAINER = str(ROOT / "dqn_racer.py")
 SWEEP_KEYS = {"description", "runs", "seeds", "flags", "variants", "resources", "evaluation",
-              "figures"}
+              "figures", "peers"}
 RESOURCE_KEYS = {"threads", "gpus"}
 EVALUATION_KEYS = {"flags", "columns"}
 FIGURE_KEYS = {"out", "groups", "evaluations", "metric", "until", "smooth", "window", "title"}
@@ -98,6 +98,7 @@ class Sweep:
     trials: list
     columns: tuple
     figures: list
+    peers: list = dataclasses.field(default_factory=list)  # folders of peers' runs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,12 +223,19 @@ def load_sweep(path, runs_dir):
             _, settings = trainer_settings(trial_flags, where)
             trials.append(Trial(variant, seed, os.path.join(runs_folder, run_name), trial_flags,
                                 settings, threads, gpus))
+    peers = spec.get("peers", [])
+    if not isinstance(peers, list) or not all(isinstance(p, str) and NAME.fullmatch(p)
+                                              for p in peers):
+        raise SweepError(f"{path}: 'peers' must be a list of names of peers' runs "
+                         f"(<name>_s<seed> in the runs folder, e.g. experiments/sb3_peer.py's)")
+    peer_folders = [os.path.join(runs_folder, f"{peer}_s{seed}") for peer in peers
+                    for seed in seeds]
     figures = spec.get("figures", [])
     if not isinstance(figures, list):
         raise SweepError(f"{path}: figures must be [[figures]] tables")
     for index, figure in enumerate(figures):
         check_figure(figure, variants, f"{path}: figure {index + 1}")
-    return Sweep(name, runs_folder, trials, tuple(columns), figures)
+    return Sweep(name, runs_folder, trials, tuple(columns), figures, peer_folders)
 
 
 def differences(settings, saved):
@@ -727,8 +735,36 @@ def collect(sweeps, out_dir, say=print):
             why_not = draw_figure(sweep, figure, folder, done)
             if why_not:
                 say(why_not)
-        for line in [*summary_table(sweep, done), *driving_table(sweep, done)]:
+        for line in [*summary_table(sweep, done), *driving_table(sweep, done),
+                     *heldout_report(sweep, done, folder)]:
             say(line)
+
+
+def heldout_report(sweep, done, folder):
+    """study_report's held-out scores with rliable's interval estimates of the finished trials
+    and peers' runs: <name>_heldout.csv, <name>_rliable.png and the table's lines."""
+    groups = {}
+    total_steps = max(trial.settings["total_steps"] for trial in sweep.trials)
+    runs = [(trial.variant, trial.folder, trial.settings) for trial in sweep.trials
+            if trial in done]
+    try:
+        import study_report
+
+        # a peer's run counts once it has been scored at the sweep's last step
+        runs += [(os.path.basename(peer).rsplit("_s", 1)[0], peer, None) for peer in sweep.peers
+                 if read_summary(peer).get("step", 0) >= total_steps or os.path.isfile(
+                     study_report.heldout_path(peer, f"step_{total_steps}"))]
+
+        for variant, run, settings in runs:
+            groups.setdefault(variant, []).append({"run": os.path.basename(run),
+                                                   **study_report.run_scores(run, total_steps,
+                                                                             settings)})
+        if not groups:
+            return []
+        return [f"{sweep.name}: held-out scores at step {total_steps:,}",
+                *study_report.write_outputs(groups, os.path.join(folder, sweep.name))]
+    except ImportError as error:
+        return [f"{sweep.name}: no held-out report: {error} (it needs the `plots` extra)"]
 
 
 # ---------------------------------------------------------------------------------------------
