@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import sim  # noqa: F401
-from sim.play import Session, _option_value, build_parser, main, make_play_env
+from sim.play import _option_value, build_parser, main, make_play_env
+from sim.recording import load_episodes, replay
 from sim.window import lap_caption
 
 pygame = pytest.importorskip("pygame")
@@ -25,16 +26,16 @@ NOOP, FASTER, RIGHT_FASTER, SLOWER = 8, 6, 3, 7  # the "9" set's indices
 
 # `python -m sim.play ... --record` with a script that posts key events to pygame's queue after
 # the given step (1-based); gymnasium's play loop reads the queue after each step, so each post
-# changes the action of the next step.
+# changes the action of the next step. "interrupt" sends this process SIGINT, as Ctrl-C does.
 DRIVER = """
-import json, os, sys
+import json, os, signal, sys
 os.environ["SDL_VIDEODRIVER"] = "dummy"
 import pygame
 import sim.play
 
 KEY = {"up": pygame.K_UP, "down": pygame.K_DOWN, "right": pygame.K_RIGHT}
 SCRIPT = {1: [("down", "up")], 16: [("down", "right")],
-          18: [("up", "right"), ("up", "up"), ("down", "down")], 21: [("quit", None)]}
+          18: [("up", "right"), ("up", "up"), ("down", "down")], 21: [(sys.argv[2], None)]}
 steps = 0
 
 def script(*transition):
@@ -43,40 +44,68 @@ def script(*transition):
     for kind, key in SCRIPT.get(steps, []):
         if kind == "quit":
             pygame.event.post(pygame.event.Event(pygame.QUIT))
+        elif kind == "interrupt":
+            os.kill(os.getpid(), signal.SIGINT)
         else:
             event = pygame.KEYDOWN if kind == "down" else pygame.KEYUP
             pygame.event.post(pygame.event.Event(event, key=KEY[key]))
 
-unscripted = sim.play.play
-sim.play.play = lambda env, **settings: unscripted(env, callback=script, **settings)
-sim.play.main(["Racer-v0", "--track", "straight", "--render-width", "160", "--render-height",
-               "120", "--fps", "1000", "--seed", "0", "--record", sys.argv[1]])
+code = sim.play.main(["Racer-v0", "--track", "straight", "--render-width", "160",
+                      "--render-height", "120", "--fps", "1000", "--seed", "0", "--record",
+                      sys.argv[1]], keys=lambda env: script)
 print(json.dumps({"display_open": pygame.display.get_init(), "steps": steps}))
+sys.exit(code)
 """
+
+
+def run_driver(path, last):
+    """The DRIVER script's session, ended at step 21 by `last` ("quit" or "interrupt")."""
+    return subprocess.run([sys.executable, "-c", DRIVER, str(path), last], cwd=ROOT,
+                          timeout=120, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
 def test_scripted_keys_drive_the_car_and_quit_closes_the_window(tmp_path):
     path = tmp_path / "session.npz"
-    done = subprocess.run([sys.executable, "-c", DRIVER, str(path)], cwd=ROOT, timeout=120,
-                          capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    done = run_driver(path, "quit")
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.splitlines()[-1]) == {"display_open": False, "steps": 21}
-    recording = np.load(path)
-    actions = recording["actions"].tolist()
+    (episode,), settings = load_episodes(path)
+    actions = episode.actions.tolist()
     assert actions == [NOOP] + [FASTER] * 15 + [RIGHT_FASTER] * 2 + [SLOWER] * 3
-    assert not recording["terminated"].any() and not recording["truncated"].any()
-    x, speed = recording["x"], recording["speed"]
+    assert not episode.terminated.any() and not episode.truncated.any()
+    x, speed = episode.telemetry["x"][1:], episode.telemetry["speed"][1:]  # after each step
     assert np.all(x[:16] == 0)                  # the straight track, no steering: centred
     assert np.all(np.diff(x[15:18]) > 0)        # right held: x grows every step
     assert np.all(np.diff(speed[:18]) > 0)      # up held: faster every step
     assert np.all(np.diff(speed[17:]) < 0)      # down held: the brake lowers the speed
-    assert recording["frames"].shape == (21, 84, 84, 3)
-    assert recording["lap_times"].shape == (0,) and recording["seconds_per_step"] == 0.2
-    assert str(recording["env_id"]) == "Racer-v0"
-    assert json.loads(str(recording["env_options"])) == {
-        "track": "straight", "render_width": 160, "render_height": 120}
+    assert episode.frames.shape == (22, 84, 84, 3), "the reset's frame and one per step"
+    assert episode.lap_times() == [] and episode.reset == {"seed": 0, "options": {},
+                                                           "rng_state": None}
+    assert (settings["track"], settings["action_set"], settings["obs_width"]) == (
+        "straight", "9", 84)
+    again = replay(settings, episode)
+    np.testing.assert_array_equal(again.frames, episode.frames,
+                                  err_msg="the recording replays to its frames from its seed")
     assert "21 steps, 0 episodes ended; laps: none" in done.stdout
+
+
+def test_ctrl_c_saves_the_recording_and_exits_130_without_a_traceback(tmp_path):
+    path = tmp_path / "session.npz"
+    done = run_driver(path, "interrupt")
+    assert done.returncode == 130, done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+    assert "stopped by Ctrl-C: 21 steps, 0 episodes ended; laps: none" in done.stdout
+    assert json.loads(done.stdout.splitlines()[-1]) == {"display_open": False, "steps": 21}
+    (episode,), _ = load_episodes(path)
+    assert episode.steps == 21 and len(episode.frames) == 22, "every step driven is saved"
+
+
+def test_without_pygame_play_says_how_to_install_it(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "pygame", None)  # `import pygame` raises ImportError
+    assert main(["Racer-v0"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        'racer-play: playing or render_mode="human" needs pygame: pip install "dqn-racer[play]"']
 
 
 def test_keys_to_action_is_the_nine_action_table():
@@ -116,27 +145,6 @@ def test_lap_caption():
     info = {"lap": 2, "lap_time": 3.0, "last_lap_time": 75.36}
     assert lap_caption(info, 70.0) == \
         "DQN Racer   lap 3   time 3.0   last lap 1.15.3   best lap 1.10.0"
-
-
-def test_session_records_each_completed_lap_once():
-    session = Session()
-    obs = np.zeros((2, 2, 3), np.uint8)
-
-    def step(lap, last_lap_time, terminated=False):
-        info = {"lap": lap, "last_lap_time": last_lap_time, "turns_completed": 0,
-                "distance": 0.0, "speed": 0.0, "x": 0.0, "lap_time": 0.0}
-        session.step(obs, obs, 6, 0.5, terminated, False, info)
-
-    step(0, 0.0)
-    step(1, 80.0)
-    step(1, 80.0)
-    step(2, 78.5, terminated=True)  # a lap finished on the crashing step still counts
-    step(0, 0.0)                    # the next episode starts from lap 0
-    step(1, 90.0)
-    arrays = session.arrays()
-    assert arrays["lap_times"].tolist() == [80.0, 78.5, 90.0]
-    assert arrays["lap_episode"].tolist() == [0, 0, 1]
-    assert arrays["episode"].tolist() == [0, 0, 0, 0, 1, 1] and session.best_lap_time() == 78.5
 
 
 def test_flags_are_the_env_arguments():
