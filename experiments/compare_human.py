@@ -4,18 +4,18 @@
     python dqn_racer.py --eval checkpoints/racer.pt --json eval.json
     python experiments/compare_human.py me.npz --eval-json eval.json
 
-The recording's lap_times are every lap the person completed; the evaluation JSON's episodes each
-carry a "lap_times" list (seconds of game time), so both count 0.2 s of game time per step. Drive
-the track the evaluation used (the same --track and traffic) for a fair comparison.
+The recording (an episodes file, sim.recording) holds every lap the person completed; the
+evaluation JSON's episodes each carry a "lap_times" list (seconds of game time), so both count
+0.2 s of game time per step. Drive the track the evaluation used (the same --track and traffic)
+for a fair comparison.
 """
 import argparse
 import json
 import pathlib
 import sys
 
-import numpy as np
-
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from sim.recording import load_episodes  # noqa: E402
 from sim.render import format_lap_time  # noqa: E402
 
 
@@ -41,6 +41,12 @@ def describe(who, laps):
             f"mean {format_lap_time(sum(laps) / len(laps))}")
 
 
+def recorded_laps(path):
+    """Every lap of an episodes file (sim.play --record), in order."""
+    episodes, _ = load_episodes(path)
+    return [seconds for episode in episodes for seconds in episode.lap_times()]
+
+
 def comparison(human_laps, agent_laps):
     """The lines to print: each side's laps, then the best laps' difference."""
     lines = [describe("you", human_laps), describe("the agent", agent_laps)]
@@ -53,15 +59,15 @@ def comparison(human_laps, agent_laps):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("recording", help="a `python -m sim.play --record FILE.npz` file")
+    parser.add_argument("recording", help="a `python -m sim.play --record FILE.npz` file (an "
+                        "episodes file)")
     parser.add_argument("--eval-json", required=True,
                         help="a `python dqn_racer.py --eval CKPT --json FILE` file")
     args = parser.parse_args(argv)
     try:
-        with np.load(args.recording) as recording:
-            human_laps = recording["lap_times"].tolist()
+        human_laps = recorded_laps(args.recording)
         agent_laps = agent_lap_times(json.loads(pathlib.Path(args.eval_json).read_text()))
-    except (OSError, KeyError, ValueError) as error:
+    except (OSError, ValueError) as error:
         parser.error(str(error))
     lines = comparison(human_laps, agent_laps)
     print("\n".join(lines))
