@@ -26,8 +26,15 @@ Every option after --policy is a dqn_racer.py flag (track, traffic, --random-sta
 
 --start-check N drives N diverse starts (random segment, x and speed) for 3 s each instead and
 counts the crashes: whether the world gives a driver a fair chance from such starts.
+
+--record FILE.npz saves the episodes driven as an episodes file (sim.recording: every frame from
+the reset on, the actions, rewards and the env's settings), the format of
+`python -m sim.play --record`: demonstrations for any track, e.g.
+
+    python experiments/baselines.py --policy scripted9 --action-set 9 --track v4 --episodes 10 --seed 500 --eval-laps 1 --record v4_demo.npz
 """
 import argparse
+import os
 import pathlib
 import sys
 
@@ -37,6 +44,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
 import trainer_plumbing as plumbing  # noqa: E402
 from sim.env import SECONDS_PER_STEP  # noqa: E402
+from sim.recording import RecordEpisodes  # noqa: E402
 from sim.physics import AI_LOOKAHEAD, Traffic, update_cars  # noqa: E402
 from sim.track import CENTRIFUGAL, MAX_SPEED, PLAYER_W, PLAYER_Z, SEGMENT_LENGTH, STEP  # noqa: E402
 
@@ -286,13 +294,42 @@ def start_check(args, policy, starts):
     return result
 
 
+def drive_and_record(args, policy, label, path):
+    """dqn_racer.drive_episodes with its env wrapped in a RecordEpisodes (its make_env is
+    replaced while it drives), then the episodes saved to `path`; drive_episodes' results."""
+    make_env, recorders = dqn_racer.make_env, []
+
+    def make_recorded_env(*arguments, **options):
+        recorders.append(RecordEpisodes(make_env(*arguments, **options)))
+        return recorders[-1]
+
+    dqn_racer.make_env = make_recorded_env
+    try:
+        results = dqn_racer.drive_episodes(args, policy, label)
+    finally:
+        dqn_racer.make_env = make_env
+    (recorder,) = recorders
+    recorder.save(path)
+    episodes = recorder.episodes()
+    print(f"recorded {len(episodes)} episodes, {sum(e.steps for e in episodes)} steps, "
+          f"{len(recorder.lap_times)} laps to {path}")
+    return results
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", choices=["random", "scripted", "scripted9"], required=True)
     parser.add_argument("--start-check", type=int, default=0, metavar="N",
                         help="instead of the evaluation: N diverse starts (random segment, x, "
                         "speed), 3 s each; count the crashes")
+    parser.add_argument("--record", metavar="FILE.npz", default="",
+                        help="save the episodes driven (frames, actions, rewards, settings) as "
+                        "an episodes file, the format of sim.play --record")
     known, rest = parser.parse_known_args(argv)
+    if known.record and known.start_check:
+        parser.error("--record saves the evaluation's episodes; --start-check drives none")
+    if known.record and not os.path.isdir(os.path.dirname(os.path.abspath(known.record))):
+        parser.error(f"--record {known.record}: no such folder")
     trainer_parser = plumbing.build_parser(dqn_racer.Args)
     args = dqn_racer.Args(**vars(trainer_parser.parse_args(rest)))
     try:
@@ -312,6 +349,8 @@ def main(argv=None):
         policy = scripted9_policy
     if known.start_check:
         return start_check(args, policy, known.start_check)
+    if known.record:
+        return drive_and_record(args, policy, f"baseline:{known.policy}", known.record)
     return dqn_racer.drive_episodes(args, policy, f"baseline:{known.policy}")
 
 

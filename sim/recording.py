@@ -236,6 +236,9 @@ def save_episodes(path, episodes, settings):
             np.savez_compressed(file, **arrays)
             file.flush()
             os.fsync(file.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)  # mkstemp made it private; a file is not
         os.replace(temporary, path)
     except BaseException:
         if os.path.exists(temporary):

@@ -11,7 +11,9 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 import baselines  # noqa: E402
+import dqn_racer  # noqa: E402
 import sim  # noqa: E402
+from sim import recording  # noqa: E402
 from sim.track import MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH  # noqa: E402
 
 
@@ -168,3 +170,56 @@ def test_start_check_counts_crashes_of_diverse_starts(capsys):
     assert wild == {"starts": 3, "crashes": 1, "by_cause": {"off_road": 1},
                     "on_the_first_step": 0}, "random steering leaves the road of v2 once"
     assert "diverse starts crashed within 3 s" in capsys.readouterr().out
+
+
+def test_record_saves_the_driven_episodes_as_an_episodes_file(tmp_path, capsys):
+    """scripted9 laps the 500-segment straight twice; the file holds both episodes from their
+    reset frames, in the settings they were driven with, and each replays to its frames."""
+    path = tmp_path / "demo.npz"
+    results = baselines.main(["--policy", "scripted9", "--action-set", "9", "--track",
+                              "straight", "--episodes", "2", "--seed", "4", "--eval-laps", "1",
+                              "--obs-size", "36", "--record", str(path)])
+    episodes, settings = recording.load_episodes(path)
+    assert (settings["track"], settings["action_set"], settings["obs_width"],
+            settings["max_laps"]) == ("straight", "9", 36, 1)
+    assert [episode.reset["seed"] for episode in episodes] == [4, 5]
+    assert all(episode.reset["options"] == {"random_start_steps": 10} for episode in episodes)
+    assert [episode.lap_times() for episode in episodes] == [
+        episode["lap_times"] for episode in results["episodes"]], "the evaluation's laps"
+    assert [len(episode.lap_times()) for episode in episodes] == [1, 1]
+    assert all(episode.truncated[-1] and not episode.terminated.any() for episode in episodes)
+    steps = sum(episode.steps for episode in episodes)
+    assert f"recorded 2 episodes, {steps} steps, 2 laps to {path}" in capsys.readouterr().out
+    replayed = recording.replay(settings, episodes[1])
+    np.testing.assert_array_equal(replayed.frames, episodes[1].frames)
+
+
+def test_record_drives_diverse_starts_in_traffic_with_the_drivers_actions(tmp_path):
+    path = tmp_path / "traffic.npz"
+    baselines.main(["--policy", "scripted9", "--action-set", "9", "--track", "v4",
+                    "--traffic", "200", "--sprites", "--episodes", "2", "--seed", "500",
+                    "--eval-starts", "diverse", "--max-episode-steps", "8", "--obs-size", "36",
+                    "--record", str(path)])
+    episodes, settings = recording.load_episodes(path)
+    assert (settings["traffic"], settings["sprites"], settings["max_steps"]) == (200, True, 8)
+    for number, episode in enumerate(episodes):
+        assert episode.reset["options"] == {"random_start_steps": 10,
+                                            **dqn_racer.evaluation_start("diverse", 500 + number)}
+        # the same start driven again: before each step scripted9 chooses the recorded action
+        env = sim.RacerEnv(**settings)
+        env.reset(seed=episode.reset["seed"], options=episode.reset["options"])
+        chosen = []
+        for action in episode.actions:
+            chosen.append(baselines.scripted9_action(env))
+            env.step(int(action))
+        assert chosen == episode.actions.tolist(), f"episode {number}: not scripted9's actions"
+        assert episode.steps == 8 and episode.truncated[-1]
+
+
+def test_record_refuses_the_start_check_and_a_missing_folder(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        baselines.main(["--policy", "random", "--start-check", "2", "--record", "x.npz"])
+    assert "--start-check drives none" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        baselines.main(["--policy", "random", "--record", str(tmp_path / "no" / "x.npz")])
+    assert "no such folder" in capsys.readouterr().err
