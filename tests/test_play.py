@@ -108,6 +108,30 @@ def test_without_pygame_play_says_how_to_install_it(monkeypatch, capsys):
         'racer-play: playing or render_mode="human" needs pygame: pip install "dqn-racer[play]"']
 
 
+def test_record_with_keys_records_the_scripted_drivers_lap_through_play(tmp_path, monkeypatch):
+    """experiments/record_with_keys.py: a lap of the 375-segment easy track, its keys pressed
+    after each step from scripted9's decision; the first step has no key yet (noop)."""
+    path = tmp_path / "keys.npz"
+    done = subprocess.run([sys.executable, "experiments/record_with_keys.py", "--track", "easy",
+                           "--laps", "1", "--obs-width", "36", "--obs-height", "36", "--seed",
+                           "0", "--record", str(path)], cwd=ROOT, timeout=120,
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    (episode,), settings = load_episodes(path)
+    assert len(episode.lap_times()) == 1 and episode.telemetry["lap"][-1] == 1
+    assert f"{episode.steps} steps, 0 episodes ended" in done.stdout
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import baselines
+    env = sim.RacerEnv(**settings)
+    env.reset(seed=0)
+    chosen = [NOOP]
+    for action in episode.actions[:-1]:
+        env.step(int(action))
+        chosen.append(baselines.scripted9_action(env))
+    assert episode.actions.tolist() == chosen, "the keys held are scripted9's choice"
+    assert len(set(chosen)) > 2, "it steers, not only faster"
+
+
 def test_keys_to_action_is_the_nine_action_table():
     env = make_play_env("Racer-v0")
     keys = env.unwrapped.get_keys_to_action()
