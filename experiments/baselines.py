@@ -34,7 +34,6 @@ the reset on, the actions, rewards and the env's settings), the format of
     python experiments/baselines.py --policy scripted9 --action-set 9 --track v4 --episodes 10 --seed 500 --eval-laps 1 --record v4_demo.npz
 """
 import argparse
-import os
 import pathlib
 import sys
 
@@ -44,8 +43,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import dqn_racer  # noqa: E402
 import trainer_plumbing as plumbing  # noqa: E402
 from sim.env import SECONDS_PER_STEP  # noqa: E402
-from sim.recording import RecordEpisodes  # noqa: E402
 from sim.physics import AI_LOOKAHEAD, Traffic, update_cars  # noqa: E402
+from sim.recording import RecordEpisodes, check_destination, save_episodes  # noqa: E402
 from sim.track import CENTRIFUGAL, MAX_SPEED, PLAYER_W, PLAYER_Z, SEGMENT_LENGTH, STEP  # noqa: E402
 
 LOOKAHEAD = 20       # segments ahead whose mean curve sets the target
@@ -309,10 +308,10 @@ def drive_and_record(args, policy, label, path):
     finally:
         dqn_racer.make_env = make_env
     (recorder,) = recorders
-    recorder.save(path)
     episodes = recorder.episodes()
+    save_episodes(path, episodes, recorder.settings)
     print(f"recorded {len(episodes)} episodes, {sum(e.steps for e in episodes)} steps, "
-          f"{len(recorder.lap_times)} laps to {path}")
+          f"{sum(len(e.lap_times()) for e in episodes)} laps to {path}")
     return results
 
 
@@ -328,8 +327,11 @@ def main(argv=None):
     known, rest = parser.parse_known_args(argv)
     if known.record and known.start_check:
         parser.error("--record saves the evaluation's episodes; --start-check drives none")
-    if known.record and not os.path.isdir(os.path.dirname(os.path.abspath(known.record))):
-        parser.error(f"--record {known.record}: no such folder")
+    if known.record:
+        try:
+            check_destination(known.record)
+        except ValueError as error:
+            parser.error(str(error))
     trainer_parser = plumbing.build_parser(dqn_racer.Args)
     args = dqn_racer.Args(**vars(trainer_parser.parse_args(rest)))
     try:

@@ -24,7 +24,7 @@ import gymnasium as gym
 
 import sim  # noqa: F401  (registers the ids)
 from sim.env import ACTION_SETS, PLAY_ACTION_SET, RacerEnv
-from sim.recording import RecordEpisodes
+from sim.recording import RecordEpisodes, check_destination, save_episodes
 from sim.window import import_pygame, lap_caption
 
 # RacerEnv arguments that play sets itself
@@ -115,6 +115,8 @@ def main(argv=None, keys=None):
         print(f"{parser.prog}: {error}", file=sys.stderr)
         return 2
     try:
+        if record is not None:
+            check_destination(record)
         env = RecordEpisodes(make_play_env(env_id, **args))
     except (ValueError, gym.error.Error) as error:
         parser.error(str(error))
@@ -126,11 +128,12 @@ def main(argv=None, keys=None):
     env.close()
     episodes = env.episodes()
     ended = sum(bool(e.terminated[-1] or e.truncated[-1]) for e in episodes)
-    laps = ", ".join(f"{seconds:.1f} s" for seconds in env.lap_times) or "none"
+    laps = ", ".join(f"{seconds:.1f} s" for episode in episodes
+                     for seconds in episode.lap_times()) or "none"
     print(f"{'stopped by Ctrl-C: ' if interrupted else ''}"
           f"{sum(e.steps for e in episodes)} steps, {ended} episodes ended; laps: {laps}")
     if record is not None and episodes:
-        env.save(record)
+        save_episodes(record, episodes, env.settings)
         print(f"recorded to {record}")
     elif record is not None:
         print(f"nothing to record to {record}: no step was driven")

@@ -126,12 +126,12 @@ def check_settings(recorded, wanted, path):
 class RecordEpisodes(gym.Wrapper):
     """Records every episode driven through it: the reset (seed, options, generator state) and
     its observation, then each step's observation, action, reward, flags and telemetry.
-    episodes() gives them; save(path) writes them with the env's settings."""
+    episodes() gives them, settings the env's (save_episodes writes both)."""
 
     def __init__(self, env):
         super().__init__(env)
         self.settings = env_settings(env)  # a custom reward is refused now, not at the end
-        self.lap_times = []  # every lap completed so far, in s of game time
+        self.lap_times = []  # every lap completed so far, in s of game time (a running count)
         self._episodes = []  # per reset: (reset, first frame, first telemetry, steps)
 
     def reset(self, *, seed=None, options=None):
@@ -149,19 +149,16 @@ class RecordEpisodes(gym.Wrapper):
         if self._episodes:
             steps = self._episodes[-1][3]
             before = steps[-1][-1] if steps else self._episodes[-1][2]
-            self.lap_times += lap_times([before["lap"], info["lap"]],
-                                        [before["last_lap_time"], info["last_lap_time"]])
             # one append: an interrupt (Ctrl-C) leaves the step recorded whole or not at all
             steps.append((obs, int(action), float(reward), bool(terminated), bool(truncated),
                           _telemetry(info)))
+            self.lap_times += lap_times([before["lap"], info["lap"]],
+                                        [before["last_lap_time"], info["last_lap_time"]])
         return obs, reward, terminated, truncated, info
 
     def episodes(self):
         """The recorded episodes with at least one step, as Episodes."""
         return [_episode(*record) for record in self._episodes if record[3]]
-
-    def save(self, path):
-        save_episodes(path, self.episodes(), self.settings)
 
 
 def _telemetry(info):
@@ -203,6 +200,15 @@ def _checksum(arrays):
             sha.update(f"{name}:{array.dtype.str}{array.shape};".encode())
             sha.update(memoryview(array).cast("B"))
     return sha.hexdigest()
+
+
+def check_destination(path):
+    """ValueError unless a file can be written at `path`: before a session, not after it."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"cannot record to {path}: no folder {folder}")
+    if os.path.isdir(path):
+        raise ValueError(f"cannot record to {path}: it is a folder")
 
 
 def save_episodes(path, episodes, settings):

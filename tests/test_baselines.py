@@ -222,4 +222,5 @@ def test_record_refuses_the_start_check_and_a_missing_folder(tmp_path, capsys):
     assert "--start-check drives none" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         baselines.main(["--policy", "random", "--record", str(tmp_path / "no" / "x.npz")])
-    assert "no such folder" in capsys.readouterr().err
+    assert f"cannot record to {tmp_path / 'no' / 'x.npz'}: no folder {tmp_path / 'no'}" in (
+        capsys.readouterr().err)

@@ -101,6 +101,13 @@ def test_ctrl_c_saves_the_recording_and_exits_130_without_a_traceback(tmp_path):
     assert episode.steps == 21 and len(episode.frames) == 22, "every step driven is saved"
 
 
+def test_a_recording_that_cannot_be_written_is_refused_before_playing(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit:
+        main(["Racer-v0", "--record", str(tmp_path / "no" / "me.npz")])
+    assert exit.value.code == 2
+    assert f"cannot record to {tmp_path / 'no' / 'me.npz'}: no folder" in capsys.readouterr().err
+
+
 def test_without_pygame_play_says_how_to_install_it(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "pygame", None)  # `import pygame` raises ImportError
     assert main(["Racer-v0"]) == 2
