@@ -112,6 +112,16 @@ class Args:
     max_grad_norm: float = arg(0.0, "clip the gradient norm to this (0: no clipping)", minimum=0)
     eval_every: int = arg(10_000, "drive greedily this often; keep the best as best.pt", above=0)
     eval_seed: int = arg(100, "first seed of those evaluations (report on others)", minimum=0)
+    # learning from demonstrations (DQfD, Hester et al. 2018), eq. (12)
+    demos: str = arg("", "demonstrations: episodes files of sim.play or baselines.py --record, "
+                     "separated by commas; kept in the replay for the whole run")
+    demo_pretrain_steps: int = arg(0, "updates on the demonstrations alone before the agent "
+                                   "acts", minimum=0)
+    demo_ratio: float = arg(0.25, "share of each minibatch drawn from the demonstrations",
+                            minimum=0, maximum=1)
+    demo_margin: float = arg(0.8, "margin l of the large-margin loss (12)", minimum=0)
+    demo_weight: float = arg(1.0, "weight of the large-margin loss (12) beside the TD loss",
+                             minimum=0)
     # evaluation
     eval: str = arg("", "evaluate this checkpoint instead of training")
     episodes: int = arg(10, "evaluation episodes", above=0)
@@ -184,7 +194,8 @@ class Batch(NamedTuple):
     terminated: np.ndarray    # (B,) float32, 1.0 where the episode ended at s'
     weights: np.ndarray       # (B,) float32 importance weights (all 1 for uniform replay)
     ids: np.ndarray           # (B,) int64 ring slots of the transitions
-    discounts: np.ndarray     # (B,) float32: gamma, or gamma^m after the m steps of eq. (10)
+    steps: np.ndarray         # (B,) int64: m, the rewards summed in eq. (10) (1: s' is next)
+    demonstration: np.ndarray = None  # (B,) bool: the teacher's transitions (None: no teacher)
 
 
 def random_shift(states, pad, rng):
@@ -271,14 +282,14 @@ class UniformReplay:
 
     def _batch(self, slots, weights):
         k = self.num_added - 1 - (self.num_added - 1 - slots) % self.capacity  # slot -> number
-        returns, discounts, terminated, steps = n_step_returns(*self._window(k), self.gamma)
+        returns, terminated, steps = n_step_returns(*self._window(k), self.gamma)
         states = self._stack(self._frame_numbers(k)[:, 1:])
         next_states = self._stack(self._frame_numbers(k + steps - 1)[:, :-1])
         if self.shift:
             states, next_states = (random_shift(x, self.shift, self.rng)
                                    for x in (states, next_states))
         return Batch(states, self.actions[slots], returns, next_states, terminated, weights,
-                     slots, discounts)
+                     slots, steps)
 
     def sample(self, batch_size, beta=None):
         """batch_size transitions drawn uniformly with replacement (beta is unused here)."""
@@ -316,7 +327,7 @@ class FrameStack:
 # Q-learning: eqs. (1)-(3) with the target network Q^, Double DQN (4), the loss (5), the TD
 # error (6), on batched tensors. `terminated` is 1.0 where the episode really ended (a crash);
 # a time limit (truncated) is NOT terminal: s' still has a value. Hence (1 - terminated).
-# gamma is a number, or per sample gamma^m of the n-step returns (10) (the replay's discounts).
+# gamma is a number, or per sample gamma^m after the m rewards of the n-step returns (10).
 def q_learning_target(rewards, terminated, gamma, next_q_target):
     """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a'), with
     next_q_target (B, A) the target net's Q^(s', .). Eq. (1) uses the online net instead."""
@@ -349,16 +360,15 @@ def n_step_returns(rewards, terminated, last, gamma):
     rewards, terminated, last: (B, n) for the steps t, ..., t+n-1 of each sample; last marks the
     last stored step of an episode (truncated by the time limit, or the newest step). The sum
     stops after m steps: n, or fewer at a crash (no bootstrap) or at `last` (bootstrap from the
-    state reached, as (3) does at a time limit). Returns numpy (returns, discounts gamma^m,
-    terminated, m), each (B,); n = 1 gives (r, gamma, terminated, 1): eqs. (3) and (4)."""
+    state reached, as (3) does at a time limit; learn discounts it by gamma^m). Returns numpy
+    (returns, terminated, m), each (B,); n = 1 gives (r, terminated, 1): eqs. (3) and (4)."""
     ends = (terminated > 0) | last
     ends[:, -1] = True  # the window ends after n steps at the latest
     steps = ends.argmax(axis=1) + 1
     j = np.arange(rewards.shape[1])
     returns = (rewards * np.where(j < steps[:, None], gamma ** j, 0.0)).sum(axis=1)
     done = terminated[np.arange(len(steps)), steps - 1]
-    return (returns.astype(np.float32), (gamma ** steps).astype(np.float32),
-            done.astype(np.float32), steps)
+    return returns.astype(np.float32), done.astype(np.float32), steps
 
 
 def td_errors(targets, q_taken):
@@ -481,8 +491,9 @@ def learn(q_net, target_net, optimizer, batch, args, device):
     """One gradient step on a minibatch: targets (3)/(4), TD errors (6), the loss (5) or Huber,
     then the optimizer's step (Adam by default, the paper's RMSProp with --optimizer rmsprop)."""
     # Exercise 10: the learning step
-    states, actions, rewards, next_states, terminated, discounts = (
-        torch.from_numpy(x).to(device) for x in (*batch[:5], batch.discounts))
+    states, actions, rewards, next_states, terminated, steps = (
+        torch.from_numpy(x).to(device) for x in (*batch[:5], batch.steps))
+    discounts = args.gamma ** steps  # gamma, or gamma^m after the m rewards of eq. (10)
 
     q_all = q_net(states)
     q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
@@ -499,6 +510,10 @@ def learn(q_net, target_net, optimizer, batch, args, device):
     delta = td_errors(targets, q_taken)
     weights = None if not args.prioritized else torch.from_numpy(batch.weights).to(device)
     loss = (huber_loss if args.loss == "huber" else paper_loss)(delta, weights)
+    if batch.demonstration is not None and batch.demonstration.any():  # DQfD: imitate too
+        teacher = torch.from_numpy(batch.demonstration).to(device)
+        loss = loss + args.demo_weight * large_margin_loss(q_all[teacher], actions[teacher],
+                                                           args.demo_margin).mean()
     if not torch.isfinite(loss):  # stop before a nan or inf reaches the weights
         raise FloatingPointError(f"the loss is {loss.item()}")
 
@@ -549,6 +564,18 @@ def training_start_position(train_start, episode):
     return "random" if train_start == "random" else 0.0
 
 
+def demonstration_replay(episodes, frame_shape, args, options):
+    """The teacher's episodes as a replay exactly their size: never overwritten (DQfD)."""
+    replay = UniformReplay(sum(len(episode.frames) for episode in episodes), frame_shape,
+                           args.history, args.seed + 1, **options)
+    for episode in episodes:
+        replay.add(episode.frames[0], 0, 0.0, False, episode_start=True)
+        for transition in zip(episode.frames[1:], episode.actions, episode.rewards,
+                              episode.terminated):
+            replay.add(*transition, episode_start=False)
+    return replay
+
+
 class TrainingState:
     """Everything that changes while training; trainer_plumbing saves and restores it exactly."""
 
@@ -561,10 +588,16 @@ class TrainingState:
         shape = self.env.observation_space.shape
         options = {"n_step": args.n_step, "gamma": args.gamma,
                    "shift": 4 if args.augment == "shift" else 0}  # DrQ's 4 pixels at 84 x 84
+        self.demo_batch = round(args.demo_ratio * args.batch_size) if args.demos else 0
         self.replay = (PrioritizedReplay(args.replay_size, shape, args.history, args.seed,
-                                         args.per_alpha, args.batch_size, **options)
+                                         args.per_alpha, args.batch_size - self.demo_batch,
+                                         **options)
                        if args.prioritized else
                        UniformReplay(args.replay_size, shape, args.history, args.seed, **options))
+        # DQfD: the teacher's episodes (a resumed run reads the copy its folder keeps)
+        self.demo_episodes = plumbing.load_demonstrations(args, self.env) if args.demos else []
+        self.demos = (demonstration_replay(self.demo_episodes, shape, args, options)
+                      if args.demos else None)
         self.rng = np.random.default_rng(args.seed)  # the agent's own draws (epsilon-greedy)
         self.stack = FrameStack(args.history)
         self.train_start = args.train_start
@@ -596,12 +629,42 @@ class TrainingState:
         self.step += 1
 
 
+def sample_minibatch(state, args, beta, demo_batch):
+    """args.batch_size transitions: demo_batch of them the teacher's (DQfD), flagged in
+    `demonstration`, the rest from the agent's replay."""
+    if not demo_batch:
+        return state.replay.sample(args.batch_size, beta)
+    parts = [state.demos.sample(demo_batch)]
+    if demo_batch < args.batch_size:
+        parts.insert(0, state.replay.sample(args.batch_size - demo_batch, beta))
+    batch = Batch(*(np.concatenate(field) for field in zip(*(part[:-1] for part in parts))))
+    return batch._replace(demonstration=np.arange(args.batch_size) >= args.batch_size
+                          - demo_batch)
+
+
+def update(state, args, device, batch):
+    """One learning step on a minibatch, its new priorities, and the target net Q^: a copy of
+    the online net every C updates, or an average."""
+    stats = learn(state.q_net, state.target_net, state.optimizer, batch, args, device)
+    agent = slice(None) if batch.demonstration is None else ~batch.demonstration
+    state.replay.update_priorities(batch.ids[agent], np.abs(stats.td_errors[agent]))
+    state.updates += 1
+    if args.target_tau > 0:
+        polyak_update(state.target_net, state.q_net, args.target_tau)
+    elif state.updates % args.target_period == 0:
+        state.target_net.load_state_dict(state.q_net.state_dict())
+    return stats
+
+
 def train(args):
     """Deep Q-learning with experience replay and a target network, with the paper's options."""
     device = plumbing.select_device(args.device)
     plumbing.seed_everything(args.seed, device, args.threads)
     state = TrainingState(args, device)
     with plumbing.RunFolder(args, state) as run:  # resumes a stopped run; saves on the way out
+        # DQfD's pre-training: the teacher's transitions alone, before the agent acts
+        while state.step == 0 and state.updates < args.demo_pretrain_steps and not run.stop_signal:
+            update(state, args, device, sample_minibatch(state, args, 1.0, args.batch_size))
         while state.step < args.total_steps and not run.stop_signal:
             # act epsilon-greedily; the first learning_starts steps are uniformly random
             learning = state.step >= args.learning_starts
@@ -615,20 +678,13 @@ def train(args):
             # observe the next frame and reward, store the transition
             obs, reward, terminated, truncated, state.info = state.env.step(action)
             state.store(action, obs, reward, terminated)
-            # sample a minibatch from the replay and learn from it
+            # sample a minibatch from the replay (and the teacher's) and learn from it
             if learning and state.step % args.train_frequency == 0:
                 beta = linear_beta(state.step, args.per_beta0, args.total_steps)
-                batch = state.replay.sample(args.batch_size, beta)
-                stats = learn(state.q_net, state.target_net, state.optimizer, batch, args, device)
-                state.replay.update_priorities(batch.ids, np.abs(stats.td_errors))
+                stats = update(state, args, device,
+                               sample_minibatch(state, args, beta, state.demo_batch))
                 state.episode_losses.append(stats.loss)
                 state.episode_qs.append(stats.mean_q)
-                state.updates += 1
-                # the target net Q^: a copy of the online net every C updates, or an average
-                if args.target_tau > 0:
-                    polyak_update(state.target_net, state.q_net, args.target_tau)
-                elif state.updates % args.target_period == 0:
-                    state.target_net.load_state_dict(state.q_net.state_dict())
             if args.prioritized and state.step % args.per_sort_every == 0:
                 state.replay.heap.sort()
             # log the episode that ended and start the next, evaluate greedily, save

@@ -552,6 +552,22 @@ def read_verified(path, kind):
 
 
 
+DEMOS_COPY = "demonstrations.npz"  # in the run folder: the teacher's episodes it learns from
+
+
+def load_demonstrations(args, env):
+    """The teacher's episodes (sim.recording.Episode) of --demos, each file checked against the
+    trainer's env; a resumed run reads the copy its folder keeps, whatever became of the files."""
+    from sim.recording import RecordingError, env_settings
+    from sim.recording import load_demonstrations as load
+
+    paths = [os.path.join(args.resume, DEMOS_COPY)] if args.resume else args.demos.split(",")
+    try:
+        return [episode for path in paths for episode in load(path, env_settings(env))]
+    except RecordingError as error:
+        raise RunFileError(f"--demos: {error}") from None
+
+
 def network_config(args):
     return {key: getattr(args, key) for key in NETWORK_KEYS}
 
@@ -699,6 +715,7 @@ def save_resume(run_dir, state, logs):
         "episode_rng_state": state.episode_rng_state, "agent_rng": state.rng.bit_generator.state,
         "q_net": state.q_net.state_dict(), "target_net": state.target_net.state_dict(),
         "optimizer": state.optimizer.state_dict(), "replay": replay_state(replay),
+        "demos": None if state.demos is None else replay_state(state.demos),
         "frames": {"file": frames_name, "sha256": frames_sha},
         "python_rng": random.getstate(), "torch_rng": torch.get_rng_state(),
         "numpy_rng": (numpy_rng[0], torch.from_numpy(numpy_rng[1].astype(np.int64)),
@@ -728,6 +745,8 @@ def load_resume(run_dir, state):
         state.target_net.load_state_dict(saved["target_net"])
         state.optimizer.load_state_dict(saved["optimizer"])
         restore_replay(state.replay, saved["replay"])
+        if state.demos is not None:  # its frames are the folder's copy of the demonstrations
+            restore_replay(state.demos, saved["demos"])
         random.setstate(saved["python_rng"])
         name, key, *rest = saved["numpy_rng"]
         np.random.set_state((name, key.numpy().astype(np.uint32), *rest))
@@ -872,6 +891,10 @@ class RunFolder:
             state.resumed_at = [*state.resumed_at, state.step]
         else:  # a new run, or one stopped before its first checkpoint: from the beginning
             state.start_episode(seed=args.seed)
+        if state.demo_episodes and not args.resume:
+            from sim.recording import env_settings, save_episodes
+            save_episodes(os.path.join(self.dir, DEMOS_COPY), state.demo_episodes,
+                          env_settings(state.env))
         self.metrics = CsvLog(os.path.join(self.dir, "metrics.csv"), METRICS,
                               saved and saved["metrics.csv"])
         self.evaluations = CsvLog(os.path.join(self.dir, "evaluations.csv"), EVALUATIONS,

@@ -52,7 +52,7 @@ def bare_steps_per_second(args, steps):
         rng.normal(size=args.batch_size).astype(np.float32),
         rng.integers(0, 256, shape, dtype=np.uint8), np.zeros(args.batch_size, np.float32),
         np.ones(args.batch_size, np.float32), np.arange(args.batch_size),
-        np.full(args.batch_size, args.gamma, np.float32))
+        np.ones(args.batch_size, np.int64))
     state = batch.states[0]
     dqn_racer.learn(q_net, target_net, optimizer, batch, args, device)  # warm up
     start, cpu_start = time.perf_counter(), time.process_time()

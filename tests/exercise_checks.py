@@ -205,7 +205,7 @@ def learn_setting(m, **changes):
                     rng.integers(0, 256, (8, 36, 36, 3), dtype=np.uint8),
                     (rng.random(8) < 0.3).astype(np.float32),
                     rng.uniform(0.1, 1.0, 8).astype(np.float32), np.arange(8),
-                    np.full(8, args.gamma, np.float32))
+                    np.ones(8, np.int64))
     optimizer = m.make_optimizer(args, q_net.parameters())
     return q_net, target_net, optimizer, batch, args
 

@@ -40,7 +40,7 @@ def test_learn_uses_the_chosen_target(dqn, setting):
     q_net, target_net = LinearQ(*ONLINE), LinearQ(*TARGET)
     batch = dqn.Batch(np.stack([BLACK, WHITE]), np.array([2, 0]), np.array([0.5, -1.0], np.float32),
                       np.stack([WHITE, BLACK]), np.array([0.0, 1.0], np.float32),
-                      np.ones(2, np.float32), np.arange(2), np.full(2, 0.9, np.float32))
+                      np.ones(2, np.float32), np.arange(2), np.ones(2, np.int64))
     args = dqn.Args(gamma=0.9, double=setting == "double", double_bug=setting == "double_bug",
                     optimizer="adam", batch_size=2)
     optimizer = dqn.make_optimizer(args, q_net.parameters())

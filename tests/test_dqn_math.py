@@ -2,6 +2,7 @@
 (5), the schedules, the network's shapes and one learning step."""
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -187,7 +188,7 @@ def test_learn_step_moves_q_toward_target(dqn):
     states = torch.randint(0, 256, (4, 36, 36, 1), dtype=torch.uint8, generator=g).numpy()
     batch = dqn.Batch(states, torch.tensor([0, 1, 0, 1]).numpy(), t([1.0] * 4).numpy(), states,
                       t([1.0] * 4).numpy(), t([1.0] * 4).numpy(), torch.arange(4).numpy(),
-                      t([args.gamma] * 4).numpy())
+                      np.ones(4, np.int64))
     first = dqn.learn(net, target, optimizer, batch, args, torch.device("cpu"))
     for _ in range(20):
         last = dqn.learn(net, target, optimizer, batch, args, torch.device("cpu"))

@@ -247,8 +247,8 @@ def test_n_step_targets_match_a_step_by_step_walk(dqn, history, n):
             assert batch.terminated[j] == terminated, (
                 f"{where}: terminated must be 1 exactly when a crash ends the window")
             if not terminated:
-                assert batch.discounts[j] == pytest.approx(discount), (
-                    f"{where}: the bootstrap is discounted by gamma^m after m summed rewards")
+                assert gamma ** batch.steps[j] == pytest.approx(discount), (
+                    f"{where}: the bootstrap comes after m summed rewards (discount gamma^m)")
                 assert np.array_equal(batch.next_states[j], s_next), (
                     f"{where}: the bootstrap state must be the state reached after m steps")
             cases.add("crash" if terminated else "full" if discount == pytest.approx(gamma ** n)
@@ -265,12 +265,11 @@ def test_n_step_returns_known_answers(dqn):
     r = np.array([[1.0, 2.0, 4.0]] * 4, np.float32)
     terminated = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0], [1, 0, 0]], np.float32)
     last = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0]], bool)
-    returns, discounts, done, steps = dqn.n_step_returns(r, terminated, last, 0.5)
+    returns, done, steps = dqn.n_step_returns(r, terminated, last, 0.5)
     assert returns.tolist() == [1 + 0.5 * 2 + 0.25 * 4, 1 + 0.5 * 2, 1.0, 1.0], (
         "full window 3; a crash at the second step stops the sum there; a time limit at the "
         "first step leaves only r_t; a crash at the first step too")
     assert steps.tolist() == [3, 2, 1, 1] and done.tolist() == [0, 1, 0, 1]
-    assert discounts[[0, 2]].tolist() == [0.125, 0.5], "gamma^m after m rewards"
     one = dqn.n_step_returns(r[:, :1], terminated[:, :1], last[:, :1], 0.99)
-    assert one[0].tolist() == [1.0] * 4 and one[1] == pytest.approx([0.99] * 4), (
-        "n = 1 is the one-step target of eqs. (3) and (4): r and gamma")
+    assert one[0].tolist() == [1.0] * 4 and one[2].tolist() == [1] * 4, (
+        "n = 1 is the one-step target of eqs. (3) and (4): r, then the next state")

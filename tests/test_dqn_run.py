@@ -285,7 +285,9 @@ def test_eval_loads_a_weights_only_checkpoint(dqn, tmp_path):
     plumbing.save_verified(str(path), "checkpoint", {"model": net.state_dict(), "config": config})
     summary = dqn.main(["--eval", str(path), "--episodes", "1", "--track", "easy",
                         "--eval-laps", "1", "--threads", "1"])
-    assert summary["config"] == config, "eval must build the network the checkpoint was made for"
+    assert summary["config"] == {**config, "dueling": False}, (
+        "eval must build the network the checkpoint was made for (one without 'dueling' has the "
+        "plain head)")
 
 
 def test_old_format_checkpoint_is_refused_and_can_be_upgraded(dqn, capsys, tmp_path):
@@ -300,7 +302,7 @@ def test_old_format_checkpoint_is_refused_and_can_be_upgraded(dqn, capsys, tmp_p
     plumbing.main(["upgrade", str(old), str(new)])
     summary = dqn.main(["--eval", str(new), "--episodes", "1", "--track", "easy",
                         "--eval-laps", "1", "--threads", "1"])
-    assert summary["config"] == config
+    assert summary["config"] == {**config, "dueling": False}
 
 
 def run_main(dqn, capsys, argv):
