@@ -129,10 +129,10 @@ class PaperPreset(argparse.Action):
             setattr(namespace, name, setting)
 
 
-def build_parser(args_class):
+def build_parser(args_class, add_help=True):
     """An argparse parser with one --flag per field of args_class; bools get --flag / --no-flag."""
     parser = OneLineParser(
-        description=(args_class.__doc__ or "").split("\n\n")[0],
+        description=(args_class.__doc__ or "").split("\n\n")[0], add_help=add_help,
         argument_default=argparse.SUPPRESS, formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="--preset paper sets these values of the paper (flags after it override them):\n"
                + paper_table(args_class))
@@ -164,21 +164,16 @@ def parse_settings(args_class, make_network, argv=None):
                              "continue a run, not both")
         if args.eval:
             weights, saved = load_weights(args.eval)
-            check_compatible(saved, given, f"checkpoint {args.eval!r}")
             world = {key: value for key, value in saved.get("args", {}).items()
                      if key in WORLD_KEYS and key not in given}
-            args = dataclasses.replace(args, **world, **{key: saved[key] for key in NETWORK_KEYS})
-            try:
-                validate(args)
-                check_memory(args)
-            except ValueError as error:
-                raise ValueError(f"checkpoint {args.eval!r} holds settings that cannot be used: "
-                                 f"{error}") from None
+            network = {key: saved[key] for key in NETWORK_KEYS}
+            args = checked_args(args_class, {**dataclasses.asdict(args), **world, **network},
+                                f"checkpoint {args.eval!r} holds settings that cannot be used")
+            check_compatible(saved, given, f"checkpoint {args.eval!r}")
             check_weights_fit(make_network, args, weights, args.eval)
-        else:
-            if args.resume:
-                args = resume_args(args_class, args, given)
-            check_memory(args)
+        elif args.resume:
+            args = resume_args(args_class, args, given)
+        check_memory(args)
         check_outputs(args)
     except ValueError as error:
         parser.error(str(error))
@@ -192,6 +187,8 @@ def validate(args):
 
     for f in dataclasses.fields(args):
         value, name = getattr(args, f.name), "--" + flag(f.name)
+        if type(value) is not f.type and not (f.type is float and type(value) is int):
+            raise ValueError(f"{name} must be of type {f.type.__name__}, got {value!r}")
         choices, above = f.metadata.get("choices"), f.metadata.get("above")
         low, high = f.metadata.get("minimum"), f.metadata.get("maximum")
         # argparse checks choices too, Args(...) in code does not
@@ -216,6 +213,9 @@ def validate(args):
         if getattr(args, name) + args.episodes > 2**32:
             raise ValueError(f"--{flag(name)} must be below 2**32 - --episodes "
                              f"({2**32 - args.episodes}), got {getattr(args, name)}")
+    if args.replay_size < args.history + 2:  # a transition's frames and an episode's first
+        raise ValueError(f"--replay-size must be >= {args.history + 2} (--history + 2), got "
+                         f"{args.replay_size}")
     if args.batch_size > args.replay_size:
         raise ValueError(f"--batch-size {args.batch_size} is larger than --replay-size "
                          f"{args.replay_size}")
@@ -270,16 +270,17 @@ def check_outputs(args):
             raise ValueError(f"--{name} {path!r}: the folder {folder!r} does not exist")
         if folder and not os.access(folder, os.W_OK):
             raise ValueError(f"--{name} {path!r}: the folder {folder!r} is not writable")
+        if path and os.path.isdir(path):
+            raise ValueError(f"--{name} {path!r} is a folder; name a file in it")
+    if args.gif and not args.gif.lower().endswith(".gif"):
+        raise ValueError(f"--gif {args.gif!r} must end in .gif")
     if args.eval or args.resume:
         return
-    if os.path.exists(args.runs_dir) and not os.path.isdir(args.runs_dir):
-        raise ValueError(f"--runs-dir {args.runs_dir!r} is a file, not a folder")
-    if args.run_name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", args.run_name):
-        raise ValueError(f"--run-name must be a plain folder name (letters, digits, '.', '_', "
-                         f"'-'; no path), got {args.run_name!r}")
-    if args.run_name and os.path.exists(os.path.join(args.runs_dir, args.run_name, "config.json")):
-        raise ValueError(f"--run-name {args.run_name!r}: {args.runs_dir}/{args.run_name} already "
-                         f"holds a run; continue it with --resume or choose another name")
+    if not args.runs_dir or os.path.exists(args.runs_dir) and not os.path.isdir(args.runs_dir):
+        raise ValueError(f"--runs-dir {args.runs_dir!r} is not a folder ('.' is this one)")
+    if args.run_name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,254}", args.run_name):
+        raise ValueError(f"--run-name must be a plain folder name of at most 255 letters, "
+                         f"digits, '.', '_', '-' (no path), got {args.run_name!r:.60}")
     existing = args.runs_dir
     while not os.path.isdir(existing):
         existing = os.path.dirname(os.path.abspath(existing))
@@ -304,31 +305,39 @@ def resume_args(args_class, args, given):
     config_path = os.path.join(args.resume, "config.json")
     if not os.path.isfile(config_path):
         raise ValueError(f"--resume {args.resume!r}: no run there (config.json is missing)")
-    saved = saved_settings(read_json(config_path))
+    saved = saved_settings(read_json(config_path), config_path)
     differ = sorted(set(saved) ^ {f.name for f in dataclasses.fields(args_class)})
     if differ:
         raise ValueError(f"--resume {args.resume!r}: its config.json comes from another version "
                          f"of dqn_racer.py (settings {differ} differ); start a new run")
+    resumed = {**saved, **{key: given[key] for key in RESUMABLE_KEYS if key in given}}
+    args = checked_args(args_class, resumed, f"--resume {args.resume!r}: its config.json holds "
+                        f"settings that cannot be used")
     for key, value in given.items():
         if key not in RESUMABLE_KEYS and value != saved[key]:
             raise ValueError(f"--resume: the run was started with --{flag(key)} "
                              f"{saved[key]}; it cannot change to {value}")
-    args = args_class(**{**saved, **{key: given[key] for key in RESUMABLE_KEYS if key in given}})
-    state_path = os.path.join(args.resume, "resume.pt")
-    if os.path.isfile(state_path):
-        step = read_verified(state_path, "resume file")["step"]
-        if args.total_steps <= step:
-            raise ValueError(f"--resume {args.resume!r}: the run is at step {step}; "
-                             f"--total-steps {args.total_steps} must be larger to continue it")
-    elif os.path.isfile(os.path.join(args.resume, "resume.state")):
+    if os.path.isfile(os.path.join(args.resume, "resume.state")):
         raise ValueError(f"--resume {args.resume!r}: resume.state is the old pickle format, which "
                          f"can run code when loaded and is no longer read; start a new run")
     return args
 
 
-def saved_settings(config):
+def saved_settings(config, path="config.json"):
     """A run's config.json as today's settings: those added since it started get ADDED_SETTINGS."""
+    if not isinstance(config, dict):
+        raise RunFileError(f"{path} holds {type(config).__name__}, not a run's settings")
     return {**ADDED_SETTINGS, **config}
+
+
+def checked_args(args_class, values, what):
+    """args_class(**values) checked as the command line is; else a RunFileError led by `what`."""
+    try:
+        args = args_class(**values)
+        validate(args)
+    except ValueError as error:
+        raise RunFileError(f"{what}: {error}") from None
+    return args
 
 
 def read_json(path):
@@ -446,8 +455,9 @@ def seed_everything(seed, device, threads):
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     # CPU runs are exact; on CUDA an op without a deterministic kernel only warns
     torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
-    # On a 2-core laptop the env and the network take turns, so torch may use every core.
-    torch.set_num_threads(threads or os.cpu_count() or 1)
+    # On a 2-core laptop the env and the network take turns, so torch may use every core; more
+    # threads than cores only take turns (--threads 1000 crawled): threads are capped at cores.
+    torch.set_num_threads(min(threads, os.cpu_count() or 1) or os.cpu_count() or 1)
 
 
 def peak_rss_mb():
@@ -472,7 +482,13 @@ class RunFileError(ValueError):
 
 def atomic_write(path, write):
     """Call write(file) on a temporary file, then rename it over `path`: a crash mid-write never
-    leaves a broken file, and a failed write leaves no temporary file behind."""
+    leaves a broken file, and a failed write leaves no temporary file behind. Only a regular file
+    (or a new path) is replaced so. A device, a pipe or /dev/stdout is written to as it is; a
+    symlink is written through, in place: the link stays, its target gets the content."""
+    if os.path.islink(path) or os.path.exists(path) and not os.path.isfile(path):
+        with open(path, "wb") as f:
+            write(f)
+        return
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -480,9 +496,12 @@ def atomic_write(path, write):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         if os.path.exists(tmp):
             os.remove(tmp)
+        failed = error.__context__  # torch.save reports a failed write (a full disk) so
+        if isinstance(error, RuntimeError) and isinstance(failed, OSError):
+            raise OSError(failed.errno, failed.strerror, path) from None
         raise
 
 
@@ -567,10 +586,15 @@ def load_weights(path):
     content = read_verified(path, "checkpoint")
     if not (isinstance(content, dict) and isinstance(content.get("model"), dict)
             and isinstance(content.get("config"), dict)
+            and isinstance(content["config"].get("args", {}), dict)
             and all(key in content["config"] for key in NETWORK_KEYS
                     if key not in ADDED_NETWORK_KEYS)):
         raise RunFileError(f"checkpoint {path!r} lacks 'model' weights or a 'config' with "
-                         f"{', '.join(NETWORK_KEYS)}")
+                         f"{', '.join(NETWORK_KEYS)} (and 'args' a table)")
+    if not all(torch.isfinite(weight).all() for weight in content["model"].values()
+               if isinstance(weight, torch.Tensor)):
+        raise RunFileError(f"checkpoint {path!r} holds weights that are nan or inf: they cannot "
+                           f"drive")
     return content["model"], {**ADDED_NETWORK_KEYS, **content["config"]}
 
 
@@ -689,8 +713,16 @@ def save_resume(run_dir, state, logs):
     replay = state.replay
     frames_name = f"replay_frames_{state.step}.npy"
     frames_sha = write_frames(os.path.join(run_dir, frames_name), replay.frames[:len(replay)])
+    content = resume_content(state, {"file": frames_name, "sha256": frames_sha}, logs)
+    save_verified(os.path.join(run_dir, "resume.pt"), "resume file", content)
+    for name in os.listdir(run_dir):
+        if name.startswith("replay_frames_") and name != frames_name:
+            os.remove(os.path.join(run_dir, name))
+
+
+def resume_content(state, frames, logs):
     numpy_rng = np.random.get_state()
-    content = {
+    return {
         **{name: getattr(state, name) for name in COUNTERS},
         "rolling": torch.tensor(list(state.rolling), dtype=torch.float64),
         "episode_losses": torch.tensor(state.episode_losses, dtype=torch.float64),
@@ -698,24 +730,65 @@ def save_resume(run_dir, state, logs):
         "episode_actions": torch.tensor(state.episode_actions, dtype=torch.int64),
         "episode_rng_state": state.episode_rng_state, "agent_rng": state.rng.bit_generator.state,
         "q_net": state.q_net.state_dict(), "target_net": state.target_net.state_dict(),
-        "optimizer": state.optimizer.state_dict(), "replay": replay_state(replay),
-        "frames": {"file": frames_name, "sha256": frames_sha},
-        "python_rng": random.getstate(), "torch_rng": torch.get_rng_state(),
+        "optimizer": state.optimizer.state_dict(), "replay": replay_state(state.replay),
+        "frames": frames, "python_rng": random.getstate(), "torch_rng": torch.get_rng_state(),
         "numpy_rng": (numpy_rng[0], torch.from_numpy(numpy_rng[1].astype(np.int64)),
                       *numpy_rng[2:]),
         "logs": logs,
     }
-    save_verified(os.path.join(run_dir, "resume.pt"), "resume file", content)
-    for name in os.listdir(run_dir):
-        if name.startswith("replay_frames_") and name != frames_name:
-            os.remove(os.path.join(run_dir, name))
 
 
-def load_resume(run_dir, state):
-    """Restore `state` from run_dir/resume.pt; returns the saved positions of the CSV logs."""
+def same_form(value, reference):
+    """Whether `value` has the keys, types, dtypes and shapes of `reference` (if empty: any)."""
+    if isinstance(reference, torch.Tensor):
+        return isinstance(value, torch.Tensor) and value.dtype == reference.dtype and (
+            value.shape == reference.shape or reference.numel() == 0 and value.dim() == 1)
+    if isinstance(reference, dict):  # a state_dict is an OrderedDict
+        same = isinstance(value, dict) and (not reference or value.keys() == reference.keys())
+        return same and all(same_form(value[key], reference[key]) for key in reference)
+    if isinstance(reference, (list, tuple)):
+        same = type(value) is type(reference) and (not reference or len(value) == len(reference))
+        return same and all(map(same_form, value, reference))
+    return type(value) is type(reference)
+
+
+def check_resume(saved, state, args):
+    """ValueError naming what this run cannot use in a resume file: a form, range or setting."""
+    reference = resume_content(state, {"file": "", "sha256": ""},
+                               dict.fromkeys(("metrics.csv", "evaluations.csv"), (0, "")))
+    groups = reference["optimizer"]["param_groups"]  # their keys change with torch's version
+    reference["optimizer"] = {"state": {}, "param_groups": [{}] * len(groups)}
+    if isinstance(saved, dict) and saved.get("episode_seed") is None:
+        reference["episode_seed"] = None  # an int in the first episode only
+    if not same_form(saved, reference):
+        wrong = [key for key in reference
+                 if not (isinstance(saved, dict) and same_form(saved.get(key), reference[key]))]
+        raise ValueError(f"{', '.join(wrong) or 'its parts'}: not what DQN Racer writes there")
+    replay, step, n = saved["replay"], saved["step"], state.n_actions
+    if not 0 <= step <= args.total_steps:
+        raise ValueError(f"step {step} is not in [0, --total-steps {args.total_steps}]")
+    if (min(saved["updates"], saved["episode"], saved["episode_seed"] or 0) < 0
+            or replay["num_added"] != step + saved["episode"] + 1):
+        raise ValueError("its counters disagree (updates, episode, episode_seed, num_added)")
+    actions = torch.cat([replay["actions"], saved["episode_actions"]])
+    if ((actions < 0) | (actions >= n)).any():
+        raise ValueError(f"replay.actions or episode_actions hold actions outside 0..{n - 1}")
+    settings = [(f"the heap's {key}", replay["heap"][key], reference["replay"]["heap"][key])
+                for key in ("capacity", "alpha", "batch_size") if "heap" in replay]
+    for name, found, value in settings + [
+            (f"the optimizer's {key}", group.get(key, value), value)
+            for group, fresh in zip(saved["optimizer"]["param_groups"], groups)
+            for key, value in fresh.items() if key != "params"]:
+        if found != value:
+            raise ValueError(f"{name} is {found!r}, the run's settings give {value!r}")
+
+
+def load_resume(run_dir, state, args):
+    """Restore `state` from run_dir/resume.pt, checked first; returns the CSV logs' positions."""
     path = os.path.join(run_dir, "resume.pt")
     saved = read_verified(path, "resume file")
     try:
+        check_resume(saved, state, args)
         for name in COUNTERS:
             setattr(state, name, saved[name])
         state.rolling = collections.deque(saved["rolling"].tolist(), maxlen=state.rolling.maxlen)
@@ -723,17 +796,21 @@ def load_resume(run_dir, state):
         state.episode_qs = saved["episode_qs"].tolist()
         state.episode_actions = saved["episode_actions"].tolist()
         state.episode_rng_state = saved["episode_rng_state"]
+        state.env.unwrapped.np_random.bit_generator.state = state.episode_rng_state  # its form
         state.rng.bit_generator.state = saved["agent_rng"]
         state.q_net.load_state_dict(saved["q_net"])
         state.target_net.load_state_dict(saved["target_net"])
         state.optimizer.load_state_dict(saved["optimizer"])
+        if any(moment.dim() and moment.shape != weight.shape for weight, moments  # unchecked
+               in state.optimizer.state.items() for moment in moments.values()):
+            raise ValueError("the optimizer holds a moment of another shape than its weight")
         restore_replay(state.replay, saved["replay"])
         random.setstate(saved["python_rng"])
         name, key, *rest = saved["numpy_rng"]
         np.random.set_state((name, key.numpy().astype(np.uint32), *rest))
         torch.set_rng_state(saved["torch_rng"])
         frames = saved["frames"]
-    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as error:
         raise RunFileError(f"resume file {path!r} does not fit this run's settings: "
                            f"{first_line(error)}") from None
     read_frames_into(os.path.join(run_dir, frames["file"]),
@@ -809,6 +886,20 @@ class CsvLog:
         self.file.close()
 
 
+def hold_run_folder(run_dir):
+    """The run folder's file `lock`, open and locked (flock) until closed: one writer per run.
+    An OS lock ends with its process however that ends, so a killed run leaves none behind."""
+    lock = open(os.path.join(run_dir, "lock"), "a")
+    try:
+        if os.name == "posix":  # elsewhere (Windows) nothing is locked: no second writer refused
+            import fcntl
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        raise RunFileError(f"{run_dir} is in use: another process is writing this run") from None
+    return lock
+
+
 def clean_stale_temporary_files(run_dir):
     for name in os.listdir(run_dir):
         if name.endswith(".tmp"):
@@ -837,8 +928,8 @@ class StopOnSignal:
 
 
 class RunFolder:
-    """runs/<name>/ of one training run: config.json, metrics.csv, evaluations.csv,
-    step_<N>.pt, last.pt, best.pt, resume.pt, summary.json and TensorBoard's files.
+    """runs/<name>/ of one training run, held by it alone (`lock`): config.json, metrics.csv,
+    evaluations.csv, step_<N>.pt, last.pt, best.pt, resume.pt, summary.json, TensorBoard's files.
 
     Entered, it restores a resumed run into the training state (or starts its first episode);
     left, it saves everything and writes summary.json, also after Ctrl-C, SIGTERM or divergence.
@@ -848,10 +939,15 @@ class RunFolder:
         self.args, self.state, self.start_clock = args, state, time.perf_counter()
         if args.resume:
             self.dir = args.resume
+            self.lock = hold_run_folder(self.dir)
         else:
             name = args.run_name or f"racer_s{args.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
             self.dir = os.path.join(args.runs_dir, name)
             os.makedirs(self.dir, exist_ok=True)
+            self.lock = hold_run_folder(self.dir)
+            if os.path.exists(os.path.join(self.dir, "config.json")):  # checked once it is ours
+                raise RunFileError(f"{self.dir} already holds a run; continue it with --resume "
+                                   f"or choose another --run-name")
             self.args = args = dataclasses.replace(args, run_name=name)
             config = json.dumps(dataclasses.asdict(args), indent=2).encode()
             atomic_write(os.path.join(self.dir, "config.json"), lambda f: f.write(config))
@@ -867,11 +963,10 @@ class RunFolder:
         args, state = self.args, self.state
         clean_stale_temporary_files(self.dir)
         saved = None
+        state.start_episode(seed=args.seed)  # from the beginning; a resumed run is restored over
         if args.resume and os.path.isfile(os.path.join(self.dir, "resume.pt")):
-            saved = load_resume(self.dir, state)
+            saved = load_resume(self.dir, state, args)
             state.resumed_at = [*state.resumed_at, state.step]
-        else:  # a new run, or one stopped before its first checkpoint: from the beginning
-            state.start_episode(seed=args.seed)
         self.metrics = CsvLog(os.path.join(self.dir, "metrics.csv"), METRICS,
                               saved and saved["metrics.csv"])
         self.evaluations = CsvLog(os.path.join(self.dir, "evaluations.csv"), EVALUATIONS,
@@ -954,7 +1049,6 @@ class RunFolder:
         save_resume(self.dir, state, logs)
 
     def __exit__(self, kind, error, traceback):
-        self.stop.__exit__()
         self.bar.close()
         state, loop_end = self.state, (time.perf_counter(), time.process_time())
         if isinstance(error, FloatingPointError):
@@ -967,7 +1061,7 @@ class RunFolder:
             self.save_checkpoint(state)
         if finite and not os.path.isfile(os.path.join(self.dir, "best.pt")):
             save_weights(os.path.join(self.dir, "best.pt"), state.q_net, self.args, state.step)
-        self.write_summary(state, loop_end)
+        self.write_summary(state, loop_end)  # a signal meanwhile is recorded: the run is saved
         self.close()
         self.report(finite)
         return True
@@ -985,16 +1079,19 @@ class RunFolder:
             summary["learning_steps_per_cpu_second"] = steps / max(cpu, 1e-9)
         summary["wall_seconds"] = time.perf_counter() - self.start_clock
         summary["peak_rss_mb"] = peak_rss_mb()
+        summary["evaluations_bytes"] = os.path.getsize(self.evaluations.path)  # sweep.py's
         text = json.dumps(summary, indent=2).encode()
         atomic_write(os.path.join(self.dir, "summary.json"), lambda f: f.write(text))
         self.summary = summary
 
     def close(self):
+        self.stop.__exit__()
         self.metrics.close()
         self.evaluations.close()
         if self.writer is not None:
             self.writer.close()
         self.state.env.close()
+        self.lock.close()
 
     def report(self, finite):
         summary = self.summary
@@ -1036,6 +1133,9 @@ class OneLineErrors:
             print(f"dqn_racer.py: error: {error}; the run's previous files are kept",
                   file=sys.stderr)
             raise SystemExit(1)
+        if isinstance(error, KeyboardInterrupt):  # before a run takes SIGINT over, or after
+            print("dqn_racer.py: interrupted by SIGINT; nothing was saved", file=sys.stderr)
+            raise SystemExit(EXIT_CODES["SIGINT"])
         return False
 
 
@@ -1110,8 +1210,8 @@ def evaluation_summary(args, label, episodes, lap_length, gif_frames, quiet):
         atomic_write(args.json, lambda f: f.write(text))
     if args.gif:
         # one agent step is 0.2 s of game time: 200 ms per frame plays in real time
-        gif_frames[0].save(args.gif, save_all=True, append_images=gif_frames[1:], duration=200,
-                           loop=0)
+        atomic_write(args.gif, lambda f: gif_frames[0].save(
+            f, format="GIF", save_all=True, append_images=gif_frames[1:], duration=200, loop=0))
     return summary
 
 

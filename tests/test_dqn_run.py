@@ -342,6 +342,77 @@ def test_bad_input_exits_with_code_2_and_names_the_problem(dqn, capsys, argv, me
     assert "Traceback" not in err
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--run-name", "a" * 300], "--run-name must be a plain folder name of at most 255"),
+    (["--runs-dir", ""], "--runs-dir '' is not a folder"),
+    (["--replay-size", "1", "--batch-size", "1", "--learning-starts", "1"],
+     "--replay-size must be >= 3"),
+])
+def test_bad_run_settings_exit_2_before_the_run_writes_anything(dqn, capsys, tmp_path,
+                                                                monkeypatch, argv, message):
+    """A 300-character name, an empty --runs-dir (it wrote into the current folder), a replay
+    too small to hold one transition."""
+    monkeypatch.chdir(tmp_path)
+    code, err = run_main(dqn, capsys, [*SMALL, "--total-steps", "120", "--runs-dir",
+                                       str(tmp_path / "runs"), *argv])
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert os.listdir(tmp_path) == [], "nothing may be written"
+
+
+def test_threads_beyond_the_cores_are_capped_at_the_cores():
+    """--threads 1000 on a 2-core machine crawled (load 159, nothing finished): torch gets one
+    thread per core at most; 0 still means one per core."""
+    cores = os.cpu_count()
+    try:
+        for threads, expected in ((1000, cores), (0, cores), (1, 1)):
+            plumbing.seed_everything(1, torch.device("cpu"), threads)
+            assert torch.get_num_threads() == expected, f"--threads {threads}"
+    finally:
+        torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("flag, name, message", [
+    ("--json", "folder", "is a folder"),
+    ("--gif", "folder", "is a folder"),
+    ("--gif", "drive.png", "must end in .gif"),
+    ("--gif", "drive", "must end in .gif"),
+])
+def test_bad_eval_outputs_exit_2_before_the_evaluation(dqn, capsys, smoke_run, tmp_path, flag,
+                                                       name, message):
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(SystemExit) as exit_info:
+        dqn.main(["--eval", str(smoke_run[0] / "smoke" / "best.pt"), "--episodes", "1",
+                  "--eval-laps", "1", "--threads", "1", flag, str(tmp_path / name),
+                  "--gif-steps", "3"])
+    out, err = capsys.readouterr()
+    assert exit_info.value.code == 2 and message in err and "Traceback" not in err, err
+    assert "episode 0" not in out, "checked before the evaluation, not after"
+    assert os.listdir(tmp_path) == ["folder"]
+
+
+def test_eval_writes_through_symlinks_and_keeps_them(dqn, smoke_run, tmp_path):
+    """--json and --gif naming symlinks: the links stay links, their targets get the files."""
+    for name in ("summary.json", "drive.gif"):
+        (tmp_path / name).write_bytes(b"old")
+        (tmp_path / f"link_{name}").symlink_to(tmp_path / name)
+    dqn.main(["--eval", str(smoke_run[0] / "smoke" / "best.pt"), "--episodes", "1",
+              "--eval-laps", "1", "--threads", "1", "--json", str(tmp_path / "link_summary.json"),
+              "--gif", str(tmp_path / "link_drive.gif"), "--gif-steps", "3"])
+    for name in ("summary.json", "drive.gif"):
+        assert (tmp_path / f"link_{name}").is_symlink(), f"--{name} replaced the link by a file"
+    assert json.loads((tmp_path / "summary.json").read_text())["total"]["episodes"] == 1
+    assert Image.open(tmp_path / "drive.gif").n_frames == 3
+
+
+def test_summary_counts_the_bytes_of_the_runs_evaluations(smoke_run):
+    """experiments/sweep.py reads a finished run's evaluations.csv up to these bytes: a row
+    added later is not the run's."""
+    run_dir = smoke_run[0] / "smoke"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["evaluations_bytes"] == (run_dir / "evaluations.csv").stat().st_size
+
+
 @pytest.mark.parametrize("field, value", [("train_start", "middle"), ("optimizer", "sgd"),
                                           ("track", "v9")])
 def test_validate_checks_choices_of_args_built_in_code(dqn, field, value):

@@ -3,6 +3,7 @@ of the restructured trainer against the metrics the single-file trainer wrote be
 import csv
 import os
 import pathlib
+import stat
 
 import numpy as np
 import pytest
@@ -73,6 +74,30 @@ def test_atomic_write_keeps_the_old_file_and_no_temporary_one_after_a_failure(tm
     with pytest.raises(OSError):
         plumbing.atomic_write(path, fail)
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["file"]
+
+
+def test_atomic_write_writes_through_a_symlink_and_keeps_it(tmp_path):
+    """A symlink is written through: the link stays a link, its target gets the content."""
+    target, link = tmp_path / "target.json", tmp_path / "link.json"
+    target.write_bytes(b"old")
+    link.symlink_to(target)
+    plumbing.atomic_write(str(link), lambda f: f.write(b"new"))
+    assert link.is_symlink() and target.read_bytes() == b"new"
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes here")
+def test_atomic_write_writes_into_a_pipe_as_it_is(tmp_path):
+    """A pipe (like a device or /dev/stdout) is written to, not replaced by a regular file."""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # a reader, so the writer's open returns
+    try:
+        plumbing.atomic_write(str(fifo), lambda f: f.write(b"summary"))
+        assert stat.S_ISFIFO(os.lstat(fifo).st_mode), "the pipe must stay a pipe"
+        assert os.read(reader, 100) == b"summary"
+    finally:
+        os.close(reader)
+    assert os.listdir(tmp_path) == ["pipe"]
 
 
 def test_save_verified_round_trips_and_names_the_kind(tmp_path):

@@ -188,3 +188,296 @@ def test_divergence_stops_with_a_message_and_keeps_the_last_good_state(tmp_path)
     assert all(torch.isfinite(t).all() for t in last.values()), "the kept weights are finite"
     summary = plumbing.read_json(str(tmp_path / "nan" / "summary.json"))
     assert summary["diverged"] and summary["step"] < 2000
+
+
+# --- one writer per run folder ---------------------------------------------------------------
+
+
+def snapshot(folder):
+    return {path.name: path.read_bytes() for path in sorted(folder.iterdir()) if path.is_file()}
+
+
+def wait_for(condition, process, what):
+    deadline = time.time() + 200
+    while not condition():
+        assert process.poll() is None and time.time() < deadline, what
+        time.sleep(0.05)
+
+
+def test_a_second_writer_of_a_run_is_refused_and_the_lock_dies_with_its_process(tmp_path):
+    """A trainer holds its run folder: a --resume of it while it runs (here stopped with SIGSTOP,
+    so every change would be the second one's) is one line and exit 2 and changes no file;
+    once the first is killed (SIGKILL: no clean-up ran) the run resumes."""
+    run = tmp_path / "one"
+    first = subprocess.Popen([sys.executable, "dqn_racer.py", *TINY, "--total-steps", "100000",
+                              "--runs-dir", str(tmp_path), "--run-name", "one"], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: (run / "resume.pt").is_file(), first, "the first run did not save")
+        first.send_signal(signal.SIGSTOP)
+        time.sleep(0.5)  # a save in progress is left as it is: the snapshot is taken after
+        before = snapshot(run)
+        step = plumbing.read_verified(str(run / "resume.pt"), "resume file")["step"]
+        second = trainer("--resume", str(run), "--total-steps", str(step + 40))
+        assert second.returncode == 2, second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1 and "in use" in second.stderr, (
+            second.stderr)
+        assert snapshot(run) == before, "the refused writer must not touch the run's files"
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+    step = plumbing.read_verified(str(run / "resume.pt"), "resume file")["step"]
+    third = trainer("--resume", str(run), "--total-steps", str(step + 40))
+    assert third.returncode == 0, f"a killed run leaves no stale lock: {third.stderr}"
+
+
+def test_a_new_run_into_a_folder_another_process_holds_writes_nothing(tmp_path):
+    """Two trainers started together on one --run-name: the second finds the folder held (the
+    first made it and has not yet written config.json) and writes nothing into it."""
+    run = tmp_path / "same"
+    run.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
+                               "f = open(sys.argv[1], 'a')\nfcntl.flock(f, fcntl.LOCK_EX)\n"
+                               "print('held', flush=True)\ntime.sleep(300)", str(run / "lock")],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        result = trainer(*TINY, "--total-steps", "80", "--runs-dir", str(tmp_path),
+                         "--run-name", "same")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert result.returncode == 2 and "in use" in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert sorted(os.listdir(run)) == ["lock"], "no config.json, no CSV row"
+
+
+# --- a run at its total steps, marked interrupted ---------------------------------------------
+
+
+def test_a_run_stopped_while_saving_its_last_step_is_finished_by_resume(dqn, finished, tmp_path,
+                                                                         monkeypatch):
+    """SIGTERM during the save of the last step: the run holds all its steps but says it was
+    interrupted (exit 143). --resume finishes it: the summary, exit 0, the same run as the
+    uninterrupted one, and the sweep counts it done."""
+    save = plumbing.save_resume
+
+    def save_then_sigterm(run_dir, state, logs):
+        save(run_dir, state, logs)
+        if state.step == 240:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(plumbing, "save_resume", save_then_sigterm)
+    stopped = dqn.main([*TINY, "--total-steps", "240", "--runs-dir", str(tmp_path),
+                        "--run-name", "late"])
+    monkeypatch.undo()
+    assert stopped["step"] == 240 and stopped["interrupted"]
+    assert plumbing.exit_code(stopped) == 143
+    run = tmp_path / "late"
+    resumed = dqn.main(["--resume", str(run)])
+    assert plumbing.exit_code(resumed) == 0 and resumed["step"] == 240
+    summary = plumbing.read_json(str(run / "summary.json"))
+    assert summary["interrupted"] is False and summary["step"] == 240, (
+        "what experiments/sweep.py counts as a finished trial")
+    assert rows(run, "metrics.csv") == rows(finished, "metrics.csv")
+    a, b = weights(run / "last.pt"), weights(finished / "last.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+# --- what the run files hold: checked like the command line ------------------------------------
+
+
+def refused_in_one_line(dqn, capsys, argv):
+    """(exit code, the one line on stderr) of dqn.main(argv), which must exit."""
+    with pytest.raises(SystemExit) as exit_info:
+        dqn.main(argv)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    return exit_info.value.code, err
+
+
+def rewrite_resume_file(run, edit):
+    content = plumbing.read_verified(str(run / "resume.pt"), "resume file")
+    edit(content)
+    plumbing.save_verified(str(run / "resume.pt"), "resume file", content)  # a valid checksum
+
+
+def setter(*keys, value):
+    def edit(content):
+        for key in keys[:-1]:
+            content = content[key]
+        content[keys[-1]] = value
+    return edit
+
+
+def set_item(*keys, index, value):
+    def edit(content):
+        for key in keys:
+            content = content[key]
+        content[index] = value
+    return edit
+
+
+CRAFTED_RESUME = {
+    "a step as a string": (setter("step", value="240"), "step"),
+    "a negative step": (setter("step", value=-5), "step"),
+    "a fractional step": (setter("step", value=120.5), "step"),
+    "a negative update count": (setter("updates", value=-1), "updates"),
+    "rolling as a list": (setter("rolling", value=[0.5, 0.25]), "rolling"),
+    "an RNG state of another generator": (setter("episode_rng_state", "bit_generator",
+                                                 value="MT19937"), "PCG64"),
+    "numpy's RNG key as a list": (lambda c: c.update(numpy_rng=("MT19937", [1, 2], 0, 0, 0.0)),
+                                  "numpy_rng"),
+    "an episode seed as a string": (setter("episode_seed", value="1"), "episode_seed"),
+    "replay actions out of range": (set_item("replay", "actions", index=5, value=7), "actions"),
+    "episode actions out of range": (set_item("episode_actions", index=0, value=9),
+                                     "episode_actions"),
+    "a negative replay count": (setter("replay", "num_added", value=-3), "num_added"),
+    "replay rewards of another length": (setter("replay", "rewards", value=torch.zeros(1)),
+                                         "replay"),
+    "the optimizer's learning rate 10": (lambda c: c["optimizer"]["param_groups"][0].update(
+        lr=10.0), "lr"),
+    "an optimizer moment of another shape": (lambda c: c["optimizer"]["state"][0].update(
+        exp_avg=torch.zeros(3)), "optimizer"),
+    "a log position as a string": (setter("logs", "metrics.csv", value=("x", "y")), "logs"),
+}
+
+
+@pytest.mark.parametrize("case", CRAFTED_RESUME)
+def test_a_resume_file_holding_what_the_run_cannot_use_is_refused(dqn, finished, tmp_path,
+                                                                  capsys, case):
+    """A resume file with a valid checksum whose content this run cannot use (the wrong type,
+    shape, range, or a setting that disagrees with config.json) is one line and exit 2, and
+    the run's files stay as they were."""
+    edit, named = CRAFTED_RESUME[case]
+    run = tmp_path / "crafted"
+    copy_run(finished, run)
+    rewrite_resume_file(run, edit)
+    before = snapshot(run)
+    code, err = refused_in_one_line(dqn, capsys, ["--resume", str(run), "--total-steps", "300"])
+    assert code == 2 and "resume.pt" in err and named in err, err
+    assert snapshot(run) == before
+
+
+@pytest.fixture(scope="module")
+def finished_prioritized(dqn, tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    dqn.main([*TINY, "--prioritized", "--total-steps", "80", "--runs-dir", str(runs),
+              "--run-name", "per"])
+    return runs / "per"
+
+
+@pytest.mark.parametrize("key, value", [("capacity", 2**20), ("alpha", 0.1)])
+def test_a_heap_of_other_settings_is_refused_before_it_is_built(dqn, finished_prioritized,
+                                                                tmp_path, capsys, key, value):
+    """The heap's capacity must be --replay-size (a crafted 2**31 would allocate 32 GB), its
+    alpha --per-alpha."""
+    run = tmp_path / "crafted"
+    copy_run(finished_prioritized, run)
+    rewrite_resume_file(run, setter("replay", "heap", key, value=value))
+    code, err = refused_in_one_line(dqn, capsys, ["--resume", str(run), "--total-steps", "120"])
+    assert code == 2 and key in err and str(value) in err
+
+
+CRAFTED_CONFIG = {
+    "gamma 5": ('"gamma": 0.99', '"gamma": 5.0', "--gamma must be in [0, 1]"),
+    "double as a string": ('"double": true', '"double": "false"', "--double must be of type bool"),
+    "obs size as a string": ('"obs_size": 36', '"obs_size": "36"',
+                             "--obs-size must be of type int"),
+    "an unknown track": ('"track": "easy"', '"track": "v9"', "v9"),
+    "a nan learning rate": ('"learning_rate": 0.0001', '"learning_rate": NaN', "finite"),
+    "a list": (None, "[1, 2]", "holds list"),
+    "null": (None, "null", "holds NoneType"),
+}
+
+
+@pytest.mark.parametrize("case", CRAFTED_CONFIG)
+def test_a_config_json_is_checked_like_the_command_line(dqn, finished, tmp_path, capsys, case):
+    """--resume checks config.json with the command line's rules (types, ranges, choices):
+    "gamma": 5.0 would train and "double": "false" would switch Double DQN on."""
+    old, new, message = CRAFTED_CONFIG[case]
+    run = tmp_path / "edited"
+    copy_run(finished, run)
+    text = (run / "config.json").read_text()
+    assert old is None or old in text
+    (run / "config.json").write_text(new if old is None else text.replace(old, new))
+    before = snapshot(run)
+    code, err = refused_in_one_line(dqn, capsys, ["--resume", str(run), "--total-steps", "300"])
+    assert code == 2 and "config.json" in err and message in err, err
+    assert snapshot(run) == before
+
+
+def rewrite_checkpoint(source, target, edit):
+    content = plumbing.read_verified(str(source), "checkpoint")
+    edit(content)
+    plumbing.save_verified(str(target), "checkpoint", content)
+
+
+@pytest.mark.parametrize("case, edit, message", [
+    ("traffic as a string", setter("config", "args", "traffic", value="200"), "--traffic"),
+    ("obs size as a string", setter("config", "obs_size", value="36"), "--obs-size"),
+    ("args as a list", setter("config", "args", value=[1]), "args"),
+    ("a nan weight", lambda c: next(iter(c["model"].values())).view(-1).__setitem__(
+        0, float("nan")), "nan or inf"),
+    ("an inf weight", lambda c: next(iter(c["model"].values())).view(-1).__setitem__(
+        0, float("inf")), "nan or inf"),
+])
+def test_a_checkpoint_holding_what_cannot_drive_is_refused(dqn, finished, tmp_path, capsys,
+                                                          case, edit, message):
+    path = tmp_path / "crafted.pt"
+    rewrite_checkpoint(finished / "last.pt", path, edit)
+    code, err = refused_in_one_line(dqn, capsys, ["--eval", str(path), "--episodes", "1",
+                                                  "--eval-laps", "1", "--threads", "1"])
+    assert code == 2 and "crafted.pt" in err and message in err, err
+
+
+# --- signals during start-up and a full disk --------------------------------------------------
+
+INTERRUPT = """\
+import os, signal, sys
+sys.path.insert(0, os.getcwd())
+import dqn_racer, trainer_plumbing
+owner = dqn_racer.TrainingState if sys.argv[1] == "__init__" else trainer_plumbing
+original = getattr(owner, sys.argv[1])
+def interrupted(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGINT)
+    return original(*args, **kwargs)
+setattr(owner, sys.argv[1], interrupted)
+sys.argv = ["dqn_racer.py", *sys.argv[2:]]
+dqn_racer.cli()
+"""
+
+
+@pytest.mark.parametrize("moment", ["__init__", "read_frames_into"])
+def test_ctrl_c_during_start_up_is_one_line_and_exit_130(finished, tmp_path, moment):
+    """Ctrl-C while the training state is built (a new run) or while a resumed run is read."""
+    if moment == "__init__":
+        argv = [*TINY, "--total-steps", "80", "--runs-dir", str(tmp_path), "--run-name", "x"]
+    else:
+        copy_run(finished, tmp_path / "x")
+        argv = ["--resume", str(tmp_path / "x"), "--total-steps", "300"]
+    result = subprocess.run([sys.executable, "-c", INTERRUPT, moment, *argv], cwd=ROOT,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 130, result.stderr
+    assert "Traceback" not in result.stderr and "SIGINT" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_FSIZE stands for a full disk")
+def test_a_full_disk_inside_torch_save_is_one_line_and_exit_1(tmp_path):
+    """Files may grow to 300 kB only: the first checkpoint (450 kB) fails inside torch.save, as
+    on a full disk; one line naming the file, exit 1, and no temporary file left."""
+    import resource
+
+    def small_disk():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead
+        resource.setrlimit(resource.RLIMIT_FSIZE,
+                           (300_000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    result = subprocess.run([sys.executable, "dqn_racer.py", *TINY, "--total-steps", "80",
+                             "--runs-dir", str(tmp_path), "--run-name", "full"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=300, preexec_fn=small_disk)
+    assert result.returncode == 1, result.stderr
+    assert "Traceback" not in result.stderr and "step_40.pt" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not [name for name in os.listdir(tmp_path / "full") if name.endswith(".tmp")]
