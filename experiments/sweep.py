@@ -13,15 +13,18 @@ the file's `runs`, else its name). The run folders are the sweep's whole state: 
 `dqn_racer.py --resume` where it saved (or starts again if it never saved), so the same command
 goes on where a stopped or killed sweep was, on any machine that sees the folders. A trial that
 fails is tried again up to --retries times and then reported; exit code 2 of the trainer (bad
-input) is reported at once. Trials of several files that share a folder run once.
+input) is reported at once. Trials of several files that share a folder run once; a second copy of
+a running sweep finds its trials' folders held by their trainers (one writer per run folder) and
+reports them failed at once, leaving the folders to the first.
 
 At the end it writes <out>/<name>_evaluations.csv (every trial's evaluations.csv rows with sweep,
 variant and seed), draws the file's figures with plot_runs.py or eval_checkpoints.py once their
 trials have finished, and prints the last evaluation of each variant: the mean over its finished
 seeds and the lowest and highest; --report writes the same for the trials finished so far and
-runs nothing (a study stopped part way, or one whose trials ran elsewhere). Exit codes: 0 every
-trial finished, 1 some failed, 2 a bad sweep file (nothing started), 130 stopped (Ctrl-C or
-SIGTERM; the running trials saved).
+runs nothing (a study stopped part way, or one whose trials ran elsewhere); of a finished trial
+it takes the evaluations.csv rows its summary.json counts, not rows added later. Exit codes: 0
+every trial finished, 1 some failed, 2 a bad sweep file (nothing started) or a damaged
+evaluations.csv, 130 stopped (Ctrl-C or SIGTERM; the running trials saved).
 """
 import argparse
 import contextlib
@@ -106,6 +109,8 @@ class Sweep:
 
 
 def check_keys(table, allowed, where):
+    if not isinstance(table, dict):
+        raise SweepError(f"{where} must be a table, got {table!r}")
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise SweepError(f"{where}: unknown key {unknown[0]!r}; the keys are {sorted(allowed)}")
@@ -114,13 +119,16 @@ def check_keys(table, allowed, where):
 def flag_list(value, where):
     if not isinstance(value, str):
         raise SweepError(f"{where} must be a string of trainer flags, got {value!r}")
-    return shlex.split(value)
+    try:
+        return shlex.split(value)
+    except ValueError as error:  # an unbalanced quote
+        raise SweepError(f"{where}: {error} in {value!r}") from None
 
 
 def trainer_settings(flags, where):
     """(the flags given, the trainer's settings they give: a dict of dqn_racer.Args), checked by
     the trainer's own parser and validate(); SweepError naming the first problem."""
-    parser = plumbing.build_parser(dqn_racer.Args)
+    parser = plumbing.build_parser(dqn_racer.Args, add_help=False)  # --help: not a setting
 
     def refuse(message):
         raise SweepError(f"{where}: {message}")
@@ -137,18 +145,20 @@ def trainer_settings(flags, where):
 
 def check_figure(figure, variants, where):
     check_keys(figure, FIGURE_KEYS, where)
-    if not isinstance(figure.get("out"), str) or not figure["out"].endswith(".png"):
-        raise SweepError(f"{where}: 'out' must be the name of a .png file")
+    out = figure.get("out")
+    if not isinstance(out, str) or not NAME.fullmatch(out) or not out.endswith(".png"):
+        raise SweepError(f"{where}: 'out' must be the name of a .png file (no folder: it goes "
+                         f"into --out), got {out!r}")
     if ("groups" in figure) == ("evaluations" in figure):
         raise SweepError(f"{where}: give either 'groups' (label = variant, drawn by plot_runs.py) "
                          f"or 'evaluations' (variants, drawn by eval_checkpoints.py)")
     named = (list(figure["groups"].values()) if isinstance(figure.get("groups"), dict)
-             else figure.get("groups", figure.get("evaluations")))
+             else figure.get("evaluations"))
     if not isinstance(named, list) or not named:
         raise SweepError(f"{where}: 'groups' must be a table label = variant, 'evaluations' a "
                          f"list of variants")
     for variant in named:
-        if variant not in variants:
+        if not isinstance(variant, str) or variant not in variants:
             raise SweepError(f"{where}: no variant {variant!r}")
     import plot_runs
 
@@ -168,6 +178,9 @@ def load_sweep(path, runs_dir):
             spec = tomllib.load(f)
     except OSError as error:
         raise SweepError(f"{path}: {error.strerror}") from None
+    except UnicodeDecodeError as error:
+        raise SweepError(f"{path}: not UTF-8 text, as TOML must be ({error.reason} at byte "
+                         f"{error.start})") from None
     except tomllib.TOMLDecodeError as error:  # a variant named twice is one of these
         raise SweepError(f"{path}: not valid TOML ({error})") from None
     check_keys(spec, SWEEP_KEYS, path)
@@ -250,8 +263,10 @@ def distinct_trials(sweeps):
     for folder, trial in by_folder.items():
         config = os.path.join(folder, "config.json")
         if os.path.isfile(config):
-            with open(config) as f:
-                saved = dqn_racer.plumbing.saved_settings(json.load(f))
+            try:
+                saved = plumbing.saved_settings(plumbing.read_json(config), config)
+            except ValueError as error:  # it names the file
+                raise SweepError(str(error)) from None
             differ = differences(trial.settings, saved)
             if differ:
                 key = differ[0]
@@ -539,12 +554,28 @@ def run_on_ray(trials, total, address, retries, progress_every, say=print):
 
 
 def read_evaluations(trial):
-    """The rows of a trial's evaluations.csv (dicts by column name; [] before the first)."""
+    """The rows of a trial's evaluations.csv (dicts by column name; [] before the first). Of a
+    finished run, only those it wrote: the bytes its summary.json counts (a row added to the
+    file afterwards is not the run's). SweepError for a file that is not the trainer's CSV."""
+    path = os.path.join(trial.folder, "evaluations.csv")
     try:
-        with open(os.path.join(trial.folder, "evaluations.csv"), newline="") as f:
-            return list(csv.DictReader(f))
+        with open(path, "rb") as f:
+            data = f.read()
     except OSError:
         return []
+    written = read_summary(trial.folder).get("evaluations_bytes")
+    if type(written) is int and finished(trial.folder, trial.settings["total_steps"]):
+        data = data[:written]
+    try:
+        reader = csv.DictReader(data.decode().splitlines())
+        rows = list(reader)
+    except UnicodeDecodeError:
+        raise SweepError(f"{path} is not UTF-8 text: it is damaged") from None
+    for number, row in enumerate(rows, 2):
+        if None in row or None in row.values():  # more cells than the header has, or fewer
+            raise SweepError(f"{path} line {number} does not have the header's "
+                             f"{len(reader.fieldnames)} cells: the file is damaged")
+    return rows
 
 
 def write_table(sweep, path):
@@ -786,7 +817,11 @@ def main(argv=None):
         if failed is None:
             print("stopped; the same command continues the sweep", flush=True)
             return 130
-    collect(sweeps, args.out, say=lambda text: print(text, flush=True))
+    try:
+        collect(sweeps, args.out, say=lambda text: print(text, flush=True))
+    except SweepError as error:  # a damaged evaluations.csv
+        print(f"sweep.py: error: {error}", file=sys.stderr)
+        return 2
     for trial, reason in failed.items():
         print(f"failed: {trial.name}: {reason}")
     return 1 if failed else 0

@@ -189,6 +189,17 @@ BAD = {
     "set by the sweep": (TINY.replace('a = ""', 'a = "--seed 5"'),
                          "variant 'a': --seed is set by the sweep"),
     "figure of no variant": (TINY.replace('B = "b"', 'B = "c"'), "figure 1: no variant 'c'"),
+    "an unbalanced quote": (TINY.replace('b = "--learning-rate 1e-3"', """b = "--track 'v2" """),
+                            "variant 'b': No closing quotation"),
+    "a variant asking for help": (TINY.replace('b = "--learning-rate 1e-3"', 'b = "--help"'),
+                                  "variant 'b': unrecognized arguments: --help"),
+    "a figure outside --out": (TINY.replace('out = "tiny.png"', 'out = "../../tiny.png"'),
+                               "figure 1: 'out' must be the name of a .png file"),
+    "figures that are no tables": ("figures = [5]\n" + TINY.split("[[figures]]")[0],
+                                   "figure 1 must be a table"),
+    "groups as a list": (TINY.replace('groups = { A = "a", B = "b" }', 'groups = ["a"]'),
+                         "figure 1: 'groups' must be a table"),
+    "resources that are no table": ("resources = 5\n" + TINY, "[resources] must be a table"),
 }
 
 
@@ -375,3 +386,73 @@ def test_report_and_dry_run_together_are_refused(tmp_path, capsys):
         sweep.main([spec, "--runs-dir", str(tmp_path), "--report", "--dry-run"])
     assert stopped.value.code == 2
     assert "--dry-run and --report: choose one" in capsys.readouterr().err
+
+
+def test_a_sweep_file_that_is_not_utf8_is_one_line_and_exit_2(tmp_path, capsys):
+    path = tmp_path / "latin.toml"
+    path.write_bytes(TINY.encode() + "# caf\u00e9\n".encode("latin-1"))
+    assert sweep.main([str(path), "--runs-dir", str(tmp_path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "not UTF-8" in err, err
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "{"])
+def test_a_run_folder_whose_config_is_not_a_run_s_is_one_line_and_exit_2(tmp_path, capsys,
+                                                                         text):
+    spec = write(tmp_path, "tiny.toml", TINY)
+    folder = tmp_path / "tiny" / "a_s1"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(text)
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "config.json" in err, err
+
+
+def finished_trial_with_evaluations(tmp_path, lines, counted):
+    """Trial a_s1 of TINY, finished (summary.json) with these evaluations.csv lines, its
+    summary counting the bytes of the first `counted` of them (the header included)."""
+    spec = write(tmp_path, "tiny.toml", TINY)
+    trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
+    os.makedirs(trial.folder)
+    text = "".join(line + "\n" for line in lines)
+    (pathlib.Path(trial.folder) / "evaluations.csv").write_text(text)
+    written = len("".join(line + "\n" for line in lines[:counted]).encode())
+    (pathlib.Path(trial.folder) / "summary.json").write_text(
+        json.dumps({"step": 300, "interrupted": False, "evaluations_bytes": written}))
+    return spec
+
+
+def test_a_row_added_after_a_trial_finished_is_not_reported(tmp_path, capsys):
+    header = "step,mean_turns_completed,crashes"
+    spec = finished_trial_with_evaluations(tmp_path, [header, "200,3.0,1", "300,5.0,0",
+                                                      "400,99.0,0"], counted=3)
+    out = tmp_path / "out"
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--out", str(out), "--report"]) == 0
+    with open(out / "tiny_evaluations.csv", newline="") as f:
+        steps = [row["step"] for row in csv.DictReader(f)]
+    assert steps == ["200", "300"], "the row appended after the run ended must be left out"
+
+
+def test_a_short_row_in_a_trials_evaluations_is_one_line_and_exit_2(tmp_path, capsys):
+    header = "step,mean_turns_completed,crashes"
+    spec = finished_trial_with_evaluations(tmp_path, [header, "200,3.0,1", "300"], counted=3)
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--report"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "evaluations.csv line 3" in err, err
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="run folders are locked with fcntl")
+def test_a_trial_whose_folder_another_writer_holds_is_refused_at_once(tmp_path):
+    """A second copy of a sweep: its trial's trainer finds the run folder held by the first's
+    and ends with exit 2 and one line, before it writes anything into the folder."""
+    import fcntl
+
+    spec = write(tmp_path, "tiny.toml", TINY)
+    trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
+    os.makedirs(trial.folder)
+    with open(os.path.join(trial.folder, "lock"), "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # as the first sweep's trainer holds it
+        code = sweep.run_attempt(trial.folder, trial.flags, 1, "cpu", 1, "second sweep")
+    assert code == 2
+    assert "in use" in sweep.last_words(trial.folder)
+    assert sorted(os.listdir(trial.folder)) == ["lock", "sweep.log"]
