@@ -200,6 +200,9 @@ BAD = {
     "groups as a list": (TINY.replace('groups = { A = "a", B = "b" }', 'groups = ["a"]'),
                          "figure 1: 'groups' must be a table"),
     "resources that are no table": ("resources = 5\n" + TINY, "[resources] must be a table"),
+    "evaluation that is no table": ("evaluation = 5\n" + TINY.split("[evaluation]")[0]
+                                    + "[[figures]]" + TINY.split("[[figures]]")[1],
+                                    "[evaluation] must be a table"),
 }
 
 
