@@ -894,7 +894,7 @@ def hold_run_folder(run_dir):
         if os.name == "posix":  # elsewhere (Windows) nothing is locked: no second writer refused
             import fcntl
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except BlockingIOError:  # held (a file system without locks: another OSError, exit 1)
         lock.close()
         raise RunFileError(f"{run_dir} is in use: another process is writing this run") from None
     return lock
