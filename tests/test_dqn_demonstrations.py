@@ -114,7 +114,8 @@ def test_demonstrations_survive_the_run_and_resume_exactly(dqn, demo_file, tmp_p
     args = plumbing.parse_settings(dqn.Args, dqn.make_network, [
         "--resume", str(tmp_path / "whole"), "--total-steps", "601"])[0]
     state = dqn.TrainingState(args, torch.device("cpu"))
-    plumbing.load_resume(str(tmp_path / "whole"), state)
+    state.start_episode(seed=args.seed)  # as RunFolder does before it restores a run
+    plumbing.load_resume(str(tmp_path / "whole"), state, args)
     recorded, _ = load_episodes(str(demo_file))
     assert state.replay.num_added > state.replay.capacity, "the agent's replay has wrapped"
     assert np.array_equal(state.demos.frames,
