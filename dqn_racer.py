@@ -533,7 +533,9 @@ def make_optimizer(args, params):
 def make_env(args, render_mode=None, max_laps=None):
     import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
 
-    return gym.make("Racer-v0", track=args.track, track_seed=args.track_seed,
+    # without the id's registered time limit: the env's own max_steps truncates (0: never)
+    spec = dataclasses.replace(gym.spec("Racer-v0"), max_episode_steps=None)
+    return gym.make(spec, track=args.track, track_seed=args.track_seed,
                     traffic=args.traffic, sprites=args.sprites, obs_mode=args.obs_mode,
                     obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
                     reward=args.reward, x_bound=args.x_bound,

@@ -7,6 +7,11 @@ Importing the package registers two environments:
                       sprites and 200 cars.
 Both take RacerEnv's keyword arguments (see sim.env.RacerEnv), e.g.
     gymnasium.make("Racer-v0", obs_mode="gray", max_laps=1)
+and carry a time limit of MAX_EPISODE_STEPS (5,000 agent steps, 1,000 s of game time, the
+trainer's --max-episode-steps): gymnasium.make wraps them in TimeLimit, so a driver that never
+crashes still ends its episodes in Stable-Baselines3's evaluate_policy, rl-zoo or CleanRL loops.
+gymnasium.make(id, max_episode_steps=N) sets another limit; dqn_racer.make_env leaves it off and
+truncates through RacerEnv's own max_steps (0: never, the paper).
 
 Modules:
     sim.track    constants, the segment builder, the layouts and sprite placement
@@ -26,9 +31,13 @@ import gymnasium
 from sim.env import RacerEnv
 from sim.track import TOTAL_CARS
 
-__all__ = ["RacerEnv"]
+__all__ = ["RacerEnv", "MAX_EPISODE_STEPS"]
+
+MAX_EPISODE_STEPS = 5_000  # the registered time limit: the trainer's --max-episode-steps
 
 gymnasium.register("Racer-v0", entry_point="sim.env:RacerEnv",
-                   kwargs={"track": "v2", "traffic": 0, "sprites": False})
+                   kwargs={"track": "v2", "traffic": 0, "sprites": False},
+                   max_episode_steps=MAX_EPISODE_STEPS)
 gymnasium.register("RacerTraffic-v0", entry_point="sim.env:RacerEnv",
-                   kwargs={"track": "v4", "traffic": TOTAL_CARS, "sprites": True})
+                   kwargs={"track": "v4", "traffic": TOTAL_CARS, "sprites": True},
+                   max_episode_steps=MAX_EPISODE_STEPS)

@@ -331,6 +331,46 @@ def test_truncation_on_max_steps_and_max_laps():
     assert 40 < steps < 100  # 100,000 units: 5 s to top speed, then 60 segments/s
 
 
+def steps_to_the_end(env, limit):
+    """Drive straight ahead on the straight track (never off the road) for at most `limit`
+    steps: (steps taken, terminated, truncated)."""
+    env.reset(seed=0)
+    for steps in range(1, limit + 1):
+        _, _, terminated, truncated, _ = env.step(FASTER)
+        if terminated or truncated:
+            return steps, terminated, truncated
+    return limit, False, False
+
+
+@pytest.mark.parametrize("env_id", ["Racer-v0", "RacerTraffic-v0"])
+def test_the_registered_ids_carry_the_trainers_time_limit(env_id, dqn):
+    assert gym.spec(env_id).max_episode_steps == sim.MAX_EPISODE_STEPS == 5_000
+    assert dqn.Args().max_episode_steps == sim.MAX_EPISODE_STEPS, "the trainer's default"
+    assert gym.make(env_id).spec.max_episode_steps == 5_000
+
+
+def test_a_driver_that_never_crashes_ends_its_episode_at_the_time_limit():
+    """Without the limit this car drives on forever (and evaluate_policy with it)."""
+    env = gym.make("Racer-v0", track="straight", obs_width=36, obs_height=36)
+    assert steps_to_the_end(env, 6_000) == (5_000, False, True)
+    env = gym.make("Racer-v0", track="straight", obs_width=36, obs_height=36,
+                   max_episode_steps=7)
+    assert steps_to_the_end(env, 6_000) == (7, False, True)
+
+
+def test_the_trainers_env_ends_by_max_episode_steps_alone(dqn, monkeypatch):
+    """The trainer truncates by --max-episode-steps (0: never, the paper), in training and in
+    evaluation, whatever limit the id carries: here a registered limit of 3 steps."""
+    monkeypatch.setattr(gym.spec("Racer-v0"), "max_episode_steps", 3)
+    assert steps_to_the_end(gym.make("Racer-v0", track="straight"), 100) == (3, False, True)
+    args = dqn.Args(track="straight", obs_size=36, max_episode_steps=0)
+    assert steps_to_the_end(dqn.make_env(args), 100) == (100, False, False)
+    assert steps_to_the_end(dqn.make_env(args, max_laps=9), 100) == (100, False, False)
+    args = dqn.Args(track="straight", obs_size=36, max_episode_steps=10)
+    assert steps_to_the_end(dqn.make_env(args), 100) == (10, False, True)
+    assert steps_to_the_end(dqn.make_env(args, max_laps=9), 100) == (10, False, True)
+
+
 def test_turns_completed_on_the_easy_track():
     env = gym.make("Racer-v0", track="easy", max_laps=1)
     _, info = env.reset(seed=0)

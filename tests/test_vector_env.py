@@ -1,12 +1,13 @@
 """gymnasium.make_vec on the racer: every info value keeps one type, so sync and async vector
-envs can stack it, and the same seed gives the same observations."""
+envs can stack it, the same seed gives the same observations, and each env ends at the registered
+time limit."""
 import hashlib
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-import sim  # noqa: F401  (registers the ids)
+import sim  # registers the ids
 
 NUM_ENVS, STEPS = 4, 500
 
@@ -62,3 +63,15 @@ def test_info_values_keep_their_type_across_steps_and_ends():
     assert seen_lanes == {-1, 0, 1, 2} and seen_collisions == {"", "car"}
     assert types["lane"] is int and types["collision"] is str and types["x"] is float
 
+
+
+def test_every_env_of_a_vector_env_ends_at_the_registered_time_limit():
+    envs = gym.make_vec("Racer-v0", num_envs=2, vectorization_mode="sync", track="straight",
+                        obs_width=36, obs_height=36)
+    envs.reset(seed=0)
+    straight_on = np.full(2, 2)  # "faster": on the straight track it never leaves the road
+    for step in range(1, sim.MAX_EPISODE_STEPS + 1):
+        _, _, terminated, truncated, _ = envs.step(straight_on)
+        assert not terminated.any()
+        assert truncated.all() == (step == sim.MAX_EPISODE_STEPS), f"step {step}: {truncated}"
+    envs.close()
