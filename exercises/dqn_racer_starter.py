@@ -79,6 +79,11 @@ class Args:
                                  "truncation bootstraps, see (3)", minimum=0)
     # Q-learning, eqs. (1)-(6)
     gamma: float = arg(0.99, "discount factor gamma of eq. (1)", minimum=0, maximum=1)
+    n_step: int = arg(1, "multi-step returns: n rewards, then the bootstrap, eq. (10) (1: eqs. "
+                      "(3)/(4))", minimum=1, maximum=100)
+    augment: str = arg("none", "shift: random shifts of up to 4 pixels of s and s' in the update "
+                       "(DrQ), never when acting", ["none", "shift"])
+    dueling: bool = arg(False, "dueling head: Q = V + A - mean A, eq. (11) (Wang et al. 2016)")
     double: bool = arg(True, "Double DQN targets, eq. (4) (off: the DQN target, eq. (3))")
     double_bug: bool = arg(False, "the original project's Double DQN bug: the online argmax on "
                            "s, not s' (original_game.md B7)")
@@ -131,9 +136,10 @@ class QNetwork(nn.Module):
 
     Input: uint8 states (B, H, W, history*C), channels last like the env's frames, scaled to
     [0, 1] here (the original fed raw 0-255 values into weights of std 0.1, original_game.md
-    B16.5); PyTorch's default initialisation."""
+    B16.5); PyTorch's default initialisation. dueling: two fc 512 streams after the convolutions,
+    a state value V(s) and advantages A(s, a), joined by eq. (11)."""
 
-    def __init__(self, in_channels, n_actions, obs_size=84):
+    def __init__(self, in_channels, n_actions, obs_size=84, dueling=False):
         super().__init__()
         self.features = nn.Sequential(
             nn.Conv2d(in_channels, 32, kernel_size=8, stride=4), nn.ReLU(),
@@ -142,18 +148,33 @@ class QNetwork(nn.Module):
             nn.Flatten(),
         )
         side = ((obs_size - 8) // 4 + 1 - 4) // 2 + 1 - 2  # 84 -> 20 -> 9 -> 7
-        self.head = nn.Sequential(nn.Linear(64 * side * side, 512), nn.ReLU(),
-                                  nn.Linear(512, n_actions))
+
+        def stream(outputs):
+            return nn.Sequential(nn.Linear(64 * side * side, 512), nn.ReLU(),
+                                 nn.Linear(512, outputs))
+
+        self.head = stream(n_actions)  # the advantages A(s, .) when dueling
+        self.value = stream(1) if dueling else None
 
     def forward(self, states):
-        x = states.permute(0, 3, 1, 2).float() / 255.0
-        return self.head(self.features(x))
+        x = self.features(states.permute(0, 3, 1, 2).float() / 255.0)
+        if self.value is None:
+            return self.head(x)
+        return dueling_q_values(self.value(x), self.head(x))
+
+
+def dueling_q_values(value, advantages):
+    """Eq. (11), the dueling head (Wang et al. 2016): Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a').
+    Subtracting the mean makes V and A identifiable: a constant added to every advantage
+    cancels, so the level of Q is V's alone."""
+    return value + advantages - advantages.mean(dim=1, keepdim=True)
 
 
 def make_network(config, device):
-    """The Q-network for a config dict with action_set, obs_mode, obs_size and history."""
+    """The Q-network for a config dict with action_set, obs_mode, obs_size, history (dueling)."""
     channels = (3 if config["obs_mode"] == "rgb" else 1) * config["history"]
-    return QNetwork(channels, int(config["action_set"]), config["obs_size"]).to(device)
+    return QNetwork(channels, int(config["action_set"]), config["obs_size"],
+                    config.get("dueling", False)).to(device)
 
 
 # Experience replay. Each frame is stored once, in a ring buffer; a transition is the frame in
@@ -162,11 +183,25 @@ def make_network(config, device):
 class Batch(NamedTuple):
     states: np.ndarray        # (B, H, W, history*C) uint8
     actions: np.ndarray       # (B,) int64
-    rewards: np.ndarray       # (B,) float32
-    next_states: np.ndarray   # (B, H, W, history*C) uint8
+    rewards: np.ndarray       # (B,) float32: r, or the n-step return of eq. (10)
+    next_states: np.ndarray   # (B, H, W, history*C) uint8: s', or the state n steps on
     terminated: np.ndarray    # (B,) float32, 1.0 where the episode ended at s'
     weights: np.ndarray       # (B,) float32 importance weights (all 1 for uniform replay)
     ids: np.ndarray           # (B,) int64 ring slots of the transitions
+    discounts: np.ndarray     # (B,) float32: gamma, or gamma^m after the m steps of eq. (10)
+
+
+def random_shift(states, pad, rng):
+    """DrQ's augmentation (Kostrikov, Yarats, Fergus 2020): each state of (B, H, W, C) moved by
+    its own random shift of up to `pad` pixels in x and y, the border pixels repeated into the
+    gap (pad the image by `pad` with its edge, crop a random H x W window). All frames of one
+    stacked state move together."""
+    batch, height, width, _ = states.shape
+    padded = np.pad(states, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    top, left = rng.integers(0, 2 * pad + 1, size=(2, batch))
+    rows = (top[:, None] + np.arange(height))[:, :, None]   # (B, H, 1)
+    columns = (left[:, None] + np.arange(width))[:, None, :]  # (B, 1, W)
+    return padded[np.arange(batch)[:, None, None], rows, columns]
 
 
 class UniformReplay:
@@ -178,8 +213,9 @@ class UniformReplay:
     slots, whose earlier frames the write head has overwritten, are skipped.
     """
 
-    def __init__(self, capacity, frame_shape, history, seed):
+    def __init__(self, capacity, frame_shape, history, seed, n_step=1, gamma=0.99, shift=0):
         self.capacity, self.history = capacity, history
+        self.n_step, self.gamma, self.shift = n_step, gamma, shift  # shift: random_shift's pad
         self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
         self.actions = np.zeros(capacity, dtype=np.int64)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -225,11 +261,26 @@ class UniformReplay:
         batch, n, height, width, channels = frames.shape
         return frames.transpose(0, 2, 3, 1, 4).reshape(batch, height, width, n * channels)
 
+    def _window(self, k):
+        """Rewards, terminated flags and episode ends (B, n_step) of the steps whose frames are
+        k, k+1, ..., k+n-1: a step is its episode's last where the next slot starts an episode
+        or where nothing newer is stored yet (those after it are then cut off)."""
+        numbers = k[:, None] + np.arange(self.n_step)
+        newest = self.num_added - 1
+        slots = np.minimum(numbers, newest) % self.capacity
+        last = (numbers >= newest) | self.episode_start[(numbers + 1) % self.capacity]
+        return self.rewards[slots], self.terminated[slots], last
+
     def _batch(self, slots, weights):
         k = self.num_added - 1 - (self.num_added - 1 - slots) % self.capacity  # slot -> number
-        numbers = self._frame_numbers(k)
-        return Batch(self._stack(numbers[:, 1:]), self.actions[slots], self.rewards[slots],
-                     self._stack(numbers[:, :-1]), self.terminated[slots], weights, slots)
+        returns, discounts, terminated, steps = n_step_returns(*self._window(k), self.gamma)
+        states = self._stack(self._frame_numbers(k)[:, 1:])
+        next_states = self._stack(self._frame_numbers(k + steps - 1)[:, :-1])
+        if self.shift:
+            states, next_states = (random_shift(x, self.shift, self.rng)
+                                   for x in (states, next_states))
+        return Batch(states, self.actions[slots], returns, next_states, terminated, weights,
+                     slots, discounts)
 
     def sample(self, batch_size, beta=None):
         """batch_size transitions drawn uniformly with replacement (beta is unused here)."""
@@ -267,6 +318,7 @@ class FrameStack:
 # Q-learning: eqs. (1)-(3) with the target network Q^, Double DQN (4), the loss (5), the TD
 # error (6), on batched tensors. `terminated` is 1.0 where the episode really ended (a crash);
 # a time limit (truncated) is NOT terminal: s' still has a value. Hence (1 - terminated).
+# gamma is a number, or per sample gamma^m of the n-step returns (10) (the replay's discounts).
 def q_learning_target(rewards, terminated, gamma, next_q_target):
     """DQN target of eqs. (2)/(3): y = r + gamma (1 - terminated) max_a' Q^(s', a'), with
     next_q_target (B, A) the target net's Q^(s', .). Eq. (1) uses the online net instead."""
@@ -292,6 +344,25 @@ def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_targe
     wrong_action = q_online_s.argmax(dim=1, keepdim=True)
     next_value = next_q_target.gather(1, wrong_action).squeeze(1)
     return rewards + gamma * (1.0 - terminated) * next_value
+
+
+def n_step_returns(rewards, terminated, last, gamma):
+    """Eq. (10), the n-step target that generalizes (3) and (4) (Sutton 1988; Rainbow, Hessel
+    et al. 2018): y = sum_{j<m} gamma^j r_{t+j} + gamma^m (1 - terminated) Q^(s_{t+m}, a*).
+
+    rewards, terminated, last: (B, n) for the steps t, ..., t+n-1 of each sample; last marks the
+    last stored step of an episode (truncated by the time limit, or the newest step). The sum
+    stops after m steps: n, or fewer at a crash (no bootstrap) or at `last` (bootstrap from the
+    state reached, as (3) does at a time limit). Returns numpy (returns, discounts gamma^m,
+    terminated, m), each (B,); n = 1 gives (r, gamma, terminated, 1): eqs. (3) and (4)."""
+    ends = (terminated > 0) | last
+    ends[:, -1] = True  # the window ends after n steps at the latest
+    steps = ends.argmax(axis=1) + 1
+    j = np.arange(rewards.shape[1])
+    returns = (rewards * np.where(j < steps[:, None], gamma ** j, 0.0)).sum(axis=1)
+    done = terminated[np.arange(len(steps)), steps - 1]
+    return (returns.astype(np.float32), (gamma ** steps).astype(np.float32),
+            done.astype(np.float32), steps)
 
 
 def td_errors(targets, q_taken):
@@ -321,6 +392,16 @@ def paper_loss(delta, weights=None):
     raise NotImplementedError("Exercise 6 (eq. 5), the paper's loss: the paper's loss of each "
                               'sample, times its weight (if any), averaged. Our solution uses 2 '
                               'lines.')
+
+
+def large_margin_loss(q, demo_actions, margin):
+    """Eq. (12), DQfD's large-margin loss (Hester et al. 2018), per sample (B,):
+    J_E = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = 0 for a = a_E and `margin` otherwise.
+    It is 0 once the demonstrator's action a_E beats every other by at least the margin, so the
+    greedy policy imitates the teacher before the TD values are right. q: (B, A) Q(s, .)."""
+    margins = torch.full_like(q, margin).scatter(1, demo_actions.unsqueeze(1), 0.0)
+    q_demo = q.gather(1, demo_actions.unsqueeze(1)).squeeze(1)
+    return (q + margins).max(dim=1).values - q_demo
 
 
 def linear_epsilon(step, start, end, decay_steps):
@@ -364,10 +445,10 @@ class PrioritizedReplay(UniformReplay):
     replayed); after each update its priority is |TD error| of eq. (6). A slot that no longer
     holds a complete transition is found when sampled: priority 0 sends it to the bottom."""
 
-    def __init__(self, capacity, frame_shape, history, seed, alpha, batch_size):
+    def __init__(self, capacity, frame_shape, history, seed, alpha, batch_size, **options):
         from replay_ext import RankBasedHeap
 
-        super().__init__(capacity, frame_shape, history, seed)
+        super().__init__(capacity, frame_shape, history, seed, **options)
         self.heap = RankBasedHeap(capacity, alpha=alpha, batch_size=batch_size, seed=seed)
 
     def add(self, frame, action, reward, terminated, episode_start):
@@ -441,7 +522,9 @@ def make_optimizer(args, params):
 def make_env(args, render_mode=None, max_laps=None):
     import sim  # noqa: F401  (registers Racer-v0 and RacerTraffic-v0)
 
-    return gym.make("Racer-v0", track=args.track, track_seed=args.track_seed,
+    # without the id's registered time limit: the env's own max_steps truncates (0: never)
+    spec = dataclasses.replace(gym.spec("Racer-v0"), max_episode_steps=None)
+    return gym.make(spec, track=args.track, track_seed=args.track_seed,
                     traffic=args.traffic, sprites=args.sprites, obs_mode=args.obs_mode,
                     obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
                     reward=args.reward, x_bound=args.x_bound,
@@ -467,9 +550,12 @@ class TrainingState:
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
         self.optimizer = make_optimizer(args, self.q_net.parameters())
         shape = self.env.observation_space.shape
+        options = {"n_step": args.n_step, "gamma": args.gamma,
+                   "shift": 4 if args.augment == "shift" else 0}  # DrQ's 4 pixels at 84 x 84
         self.replay = (PrioritizedReplay(args.replay_size, shape, args.history, args.seed,
-                                         args.per_alpha, args.batch_size) if args.prioritized
-                       else UniformReplay(args.replay_size, shape, args.history, args.seed))
+                                         args.per_alpha, args.batch_size, **options)
+                       if args.prioritized else
+                       UniformReplay(args.replay_size, shape, args.history, args.seed, **options))
         self.rng = np.random.default_rng(args.seed)  # the agent's own draws (epsilon-greedy)
         self.stack = FrameStack(args.history)
         self.train_start = args.train_start
