@@ -772,6 +772,7 @@ LINE_COLUMNS = ("mean_turns_completed", "episodes_with_a_lap", "laps", "crashes"
 DIVERSE_COLUMNS = ("mean_turns_completed", "episodes_with_a_lap", "laps_driven",
                    "crashes_per_lap", "mean_speed")
 EVALUATIONS = ("step", *LINE_COLUMNS, *(f"diverse_{name}" for name in DIVERSE_COLUMNS))
+DRIVES = "drives"  # in the run folder: drives/step_<N>.gif, the drive of each evaluation
 
 
 class CsvLog:
@@ -838,7 +839,8 @@ class StopOnSignal:
 
 class RunFolder:
     """runs/<name>/ of one training run: config.json, metrics.csv, evaluations.csv,
-    step_<N>.pt, last.pt, best.pt, resume.pt, summary.json and TensorBoard's files.
+    drives/step_<N>.gif, step_<N>.pt, last.pt, best.pt, resume.pt, summary.json and
+    TensorBoard's files.
 
     Entered, it restores a resumed run into the training state (or starts its first episode);
     left, it saves everything and writes summary.json, also after Ctrl-C, SIGTERM or divergence.
@@ -879,7 +881,14 @@ class RunFolder:
         self.writer = None
         if args.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
+            from torch.utils.tensorboard.summary import hparams
+
             self.writer = SummaryWriter(self.dir)
+            # the settings as hyperparameters, so TensorBoard's HPARAMS view compares runs by
+            # the evaluations' scalars; written to this run's file (add_hparams opens a sub-run)
+            metrics = {f"eval/{name}": 0.0 for name in EVALUATIONS[1:]}  # names only
+            for summary in hparams(dataclasses.asdict(args), metrics):
+                self.writer.file_writer.add_summary(summary)
         from tqdm import tqdm
         self.bar = tqdm(total=args.total_steps, initial=state.step, unit="step",
                         dynamic_ncols=True, disable=None)
@@ -919,32 +928,31 @@ class RunFolder:
 
     def log_evaluation(self, state, evaluate):
         """evaluations.csv's row of a greedy evaluation (evaluate() -> the totals of the paper's
-        test and the diverse one); best.pt keeps the weights that drove furthest from diverse
-        starts (training rewards cannot tell: they come with exploration and random starts).
-        With TensorBoard, the scalars and, for a new best, a drive as images (best_drive.gif)."""
+        test and the diverse one) and its drive, drives/step_<N>.gif; best.pt keeps the weights
+        that drove furthest from diverse starts (training rewards cannot tell: they come with
+        exploration and random starts). With TensorBoard, the scalars and the drive as images."""
         totals = evaluate()
         line, diverse = totals["line"], totals["diverse"]
         row = {**{name: line[name] for name in LINE_COLUMNS},
                **{f"diverse_{name}": diverse[name] for name in DIVERSE_COLUMNS}}
         self.evaluations.write([state.step] + [row[name] for name in EVALUATIONS[1:]])
+        path = self.write_drive(evaluate, state.step)
         if self.writer is not None:
             for name in EVALUATIONS[1:]:
                 self.writer.add_scalar(f"eval/{name}", row[name], state.step)
+            self.writer.add_images("eval/drive", drive_frames(path), state.step,
+                                   dataformats="NHWC")
         if diverse["laps_driven"] > state.best_score:  # how far it drives from anywhere
             state.best_score = diverse["laps_driven"]
             save_weights(os.path.join(self.dir, "best.pt"), state.q_net, self.args, state.step)
-            if self.writer is not None:
-                self.write_best_drive(evaluate, state.step)
 
-    def write_best_drive(self, evaluate, step):
-        from PIL import Image, ImageSequence
-
-        path = os.path.join(self.dir, "best_drive.gif")
+    def write_drive(self, evaluate, step):
+        """drives/step_<step>.gif: the evaluation's first diverse episode driven again with its
+        Q-values drawn (--gif-steps frames at most). Its own env and seed: the run is unchanged."""
+        os.makedirs(os.path.join(self.dir, DRIVES), exist_ok=True)
+        path = os.path.join(self.dir, DRIVES, f"step_{step}.gif")
         evaluate(gif=path)
-        with Image.open(path) as gif:
-            frames = [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
-        shown = frames[::max(1, len(frames) // 16)][:16]  # 16 frames spread over the episode
-        self.writer.add_images("eval/best_drive", np.stack(shown), step, dataformats="NHWC")
+        return path
 
     def save_checkpoint(self, state):
         for name in (f"step_{state.step}.pt", "last.pt"):
@@ -1044,6 +1052,15 @@ class OneLineErrors:
 # ---------------------------------------------------------------------------------------------
 
 
+def drive_frames(path, count=16):
+    """`count` frames of the GIF at `path` spread over it, as one (N, H, W, 3) uint8 array."""
+    from PIL import Image, ImageSequence
+
+    with Image.open(path) as gif:
+        frames = [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
+    return np.stack(frames[::max(1, len(frames) // count)][:count])
+
+
 def annotate(frame, qs, action, action_names):
     """The human view with the Q-values (if the policy has them) and the chosen action written
     on it (for the GIF)."""
@@ -1109,9 +1126,13 @@ def evaluation_summary(args, label, episodes, lap_length, gif_frames, quiet):
         text = json.dumps(summary, indent=2).encode()
         atomic_write(args.json, lambda f: f.write(text))
     if args.gif:
+        from PIL import Image
+
+        # a palette per frame by octree: a quarter of the time of Pillow's default median cut
+        # and smaller files, no visible difference (the game has few colours)
+        frames = [frame.quantize(method=Image.Quantize.FASTOCTREE) for frame in gif_frames]
         # one agent step is 0.2 s of game time: 200 ms per frame plays in real time
-        gif_frames[0].save(args.gif, save_all=True, append_images=gif_frames[1:], duration=200,
-                           loop=0)
+        frames[0].save(args.gif, save_all=True, append_images=frames[1:], duration=200, loop=0)
     return summary
 
 

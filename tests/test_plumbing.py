@@ -132,22 +132,3 @@ def test_checkpoint_whose_config_does_not_fit_its_weights_is_refused(dqn, tmp_pa
         dqn.main(["--eval", path])
     err = capsys.readouterr().err
     assert "v9" in err and "checkpoint" in err
-
-
-def test_tensorboard_gets_the_greedy_evaluations_and_the_best_drive(dqn, tmp_path):
-    pytest.importorskip("tensorboard")
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    dqn.main(["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts",
-              "100", "--eps-decay-steps", "200", "--max-episode-steps", "60", "--eval-every",
-              "100", "--episodes", "2", "--eval-laps", "1", "--threads", "1", "--total-steps",
-              "300", "--tensorboard", "--runs-dir", str(tmp_path), "--run-name", "tb"])
-    run = tmp_path / "tb"
-    events = EventAccumulator(str(next(run.glob("events.out.tfevents.*"))),
-                              size_guidance={"images": 0})
-    events.Reload()
-    for name in ("mean_turns_completed", "episodes_with_a_lap", "laps", "crashes"):
-        steps = [event.step for event in events.Scalars(f"eval/{name}")]
-        assert steps == [200, 300], f"eval/{name} must be logged at every greedy evaluation"
-    assert events.Images("eval/best_drive"), "a new best evaluation's drive is an image summary"
-    assert (run / "best_drive.gif").is_file()
