@@ -68,7 +68,7 @@ NOT_COMPARED = ("runs_dir", "resume", "device", "threads", "checkpoint_every", "
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 RESUME_FILES = ("resume.pt", "resume.state")  # the trainer's newer name first
 LOG = "sweep.log"  # in each run folder: every attempt's command and the trainer's output
-STOP = "sweep.stop"  # written by a sweep being stopped: its running trials save and end
+PROBE = ".sweep-sees-{node}"  # written in --runs-dir by a task on each node, read by the driver
 
 
 class SweepError(ValueError):
@@ -278,7 +278,10 @@ def read_summary(folder):
 def finished(folder, total_steps):
     """Whether the run in `folder` trained to the end: summary.json not interrupted, at
     total_steps or more."""
-    summary = read_summary(folder)
+    return trained_to_the_end(read_summary(folder), total_steps)
+
+
+def trained_to_the_end(summary, total_steps):
     return summary.get("interrupted") is False and summary.get("step", 0) >= total_steps
 
 
@@ -320,29 +323,40 @@ def trainer_signals():
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
 
 
-def stop_requested(folder, session):
-    """Whether this sweep (`session`) asked the trial in `folder` to stop; the stop file of an
-    earlier sweep, one that was killed before it could clean up, is removed."""
-    path = os.path.join(folder, STOP)
+class StopFlag:
+    """The sweep's stop, as a Ray actor: every attempt on every node asks it once a second, so
+    a stop reaches the trainers whether or not their node sees the driver's run folders."""
+
+    def __init__(self):
+        self.stopped = False
+
+    def stop(self):
+        self.stopped = True
+
+    def is_set(self):
+        return self.stopped
+
+
+def stop_requested(stop_flag):
+    """Whether the sweep asked its trials to stop (or is gone: its driver died with the flag)."""
+    import ray
+
     try:
-        with open(path) as f:
-            mine = f.read() == session
-    except FileNotFoundError:
-        return False
-    if not mine:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(path)
-    return mine
+        return ray.get(stop_flag.is_set.remote(), timeout=60)
+    except (ray.exceptions.RayError, TimeoutError):
+        return True
 
 
-def run_attempt(folder, flags, threads, device, attempt, session):
+def run_attempt(folder, flags, threads, device, attempt, stop_flag):
     """One attempt at a trial (a Ray task): start or resume the trainer, append its output to
-    the run folder's sweep.log, return its exit code (negative: the signal that ended it; None:
-    the sweep stopped before it started). When the sweep stops it writes the folder's stop
-    file; the trainer then gets SIGINT, saves and ends."""
+    the run folder's sweep.log; return (exit code, the run's summary.json as a dict, the node's
+    host name): the code is negative for the signal that ended it, None if the sweep stopped
+    before it started. The summary comes back with the code, so a trial that finished on a
+    node without the driver's run folders is not run again. When the sweep stops, the trainer
+    gets SIGINT, saves and ends."""
     os.makedirs(folder, exist_ok=True)
-    if stop_requested(folder, session):
-        return None
+    if stop_requested(stop_flag):
+        return None, read_summary(folder), socket.gethostname()
     command = trainer_command(folder, flags, threads, device)
     with open(os.path.join(folder, LOG), "a") as log:
         log.write(f"== attempt {attempt}, {socket.gethostname()}, {time.strftime('%F %T')}: "
@@ -353,14 +367,14 @@ def run_attempt(folder, flags, threads, device, attempt, session):
                                    stdin=subprocess.DEVNULL, cwd=ROOT,
                                    preexec_fn=trainer_signals)
         while trainer.poll() is None:
-            if stop_requested(folder, session):
+            if stop_requested(stop_flag):
                 trainer.send_signal(signal.SIGINT)
                 trainer.wait()
                 log.write("== stopped by the sweep\n")
             with contextlib.suppress(subprocess.TimeoutExpired):
                 trainer.wait(timeout=1)
         log.write(f"== exit {trainer.returncode} after {time.perf_counter() - start:.1f} s\n")
-    return trainer.returncode
+    return trainer.returncode, read_summary(folder), socket.gethostname()
 
 
 def last_words(folder):
@@ -439,7 +453,7 @@ class Scheduler:
     def __init__(self, ray, retries, progress, say):
         self.ray, self.retries, self.progress, self.say = ray, retries, progress, say
         self.has_gpu = ray.cluster_resources().get("GPU", 0) > 0
-        self.session = f"{socket.gethostname()} {os.getpid()} {time.time()}"
+        self.stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
         self.task = ray.remote(run_attempt)
         self.attempts, self.running, self.failed, self.submitted = {}, {}, {}, {}
 
@@ -449,7 +463,7 @@ class Scheduler:
         options = self.task.options(num_cpus=trial.threads, num_gpus=gpus, max_retries=0,
                                     name=trial.name)
         ref = options.remote(trial.folder, trial.flags, trial.threads, "cuda" if gpus else "cpu",
-                             self.attempts[trial], self.session)
+                             self.attempts[trial], self.stop_flag)
         self.running[ref] = trial
         self.submitted[trial] = time.monotonic()
         self.progress.watch(trial)
@@ -457,18 +471,23 @@ class Scheduler:
     def settle(self, ref):
         """Take an ended attempt: the trial is done, failed, or has its next attempt submitted."""
         trial = self.running.pop(ref)
+        total_steps = trial.settings["total_steps"]
         try:
-            code = self.ray.get(ref)
+            code, summary, host = self.ray.get(ref)
             ending = f"exit {code}"
         except self.ray.exceptions.RayError as error:  # the worker or its node died
-            code, ending = None, str(error).strip().splitlines()[0]
+            code, summary, host, ending = None, {}, "", str(error).strip().splitlines()[0]
         attempts = self.attempts[trial]
-        step = next_step(code, finished(trial.folder, trial.settings["total_steps"]),
+        seen_here = finished(trial.folder, total_steps)
+        step = next_step(code, seen_here or trained_to_the_end(summary, total_steps),
                          resume_file(trial.folder) is not None, attempts, self.retries)
         if step == "done":
             self.progress.done += 1
             self.say(f"{trial.name} finished ({time.monotonic() - self.submitted[trial]:.1f} s "
                      f"since its last attempt was submitted)")
+            if not seen_here:
+                self.say(f"{trial.name} finished on {host}, whose {trial.folder} is not the "
+                         f"one here: its run files stay on that node")
         elif step == "failed":
             self.progress.failed += 1
             self.failed[trial] = f"{ending} in attempt {attempts}: {last_words(trial.folder)}"
@@ -482,30 +501,73 @@ class Scheduler:
         """Every unfinished trial saves and ends: the running ones get SIGINT, the waiting ones
         do not start."""
         self.say(f"stopping: the {len(self.running)} unfinished trials save their state")
-        for trial in self.running.values():
-            os.makedirs(trial.folder, exist_ok=True)
-            with open(os.path.join(trial.folder, STOP), "w") as f:
-                f.write(self.session)
+        self.ray.get(self.stop_flag.stop.remote())
         self.ray.wait(list(self.running), num_returns=len(self.running), timeout=900)
-        for trial in self.running.values():
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(os.path.join(trial.folder, STOP))
 
 
-def run_on_ray(trials, total, address, retries, progress_every, say=print):
-    """Run the trials to the end on Ray (local unless `address`); return {trial: reason} of those
-    that failed, or None if SIGINT (Ctrl-C) or SIGTERM stopped the sweep: then every running
-    trial saved its state first."""
-    import ray
+def write_probe(folder, node, text):
+    """On one node (a Ray task): write `text` to the probe file of `node` in `folder`."""
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, PROBE.format(node=node)), "w") as f:
+        f.write(text)
 
-    if not ray.is_initialized():
+
+def nodes_not_seeing(ray, folder):
+    """The host names of the live Ray nodes on which `folder` is not the driver's `folder`: a
+    task pinned to each node writes a probe file there, which the driver then reads."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    text = f"{socket.gethostname()} {os.getpid()} {time.time()}"
+    nodes = [node for node in ray.nodes() if node["Alive"]]
+    probe = ray.remote(num_cpus=0, max_retries=0)(write_probe)
+    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(
+        node["NodeID"], soft=False)).remote(folder, node["NodeID"], text) for node in nodes]
+    ray.wait(refs, num_returns=len(refs), timeout=120)  # a node that does not answer: blind
+    blind = []
+    for node in nodes:
+        path = os.path.join(folder, PROBE.format(node=node["NodeID"]))
+        try:
+            with open(path) as f:
+                seen = f.read() == text
+            os.remove(path)
+        except OSError:
+            seen = False
+        if not seen:
+            blind.append(node.get("NodeManagerHostname") or node["NodeManagerAddress"])
+    return blind
+
+
+def start_ray(ray, address):
+    """Start a new Ray instance on this machine (address None), or join the cluster at
+    `address`. Without "local", ray.init would join the cluster a stale
+    /tmp/ray/ray_current_cluster names (of an earlier `ray start`)."""
+    if address is None:
         # Ray starts its workers at nice 15, and a trainer inherits it: beside other work on
         # this machine it would get a fraction of a core. A cluster keeps what `ray start` chose.
-        local = {} if address else {"_system_config": {"worker_niceness": 0}}
+        ray.init(address="local", include_dashboard=False, log_to_driver=False,
+                 logging_level="warning", _system_config={"worker_niceness": 0})
+    else:
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 logging_level="warning", **local)
+                 logging_level="warning")
+
+
+def run_on_ray(trials, total, address, retries, progress_every, say=print, runs_dir="runs"):
+    """Run the trials to the end on Ray (a new local instance unless `address`); return {trial:
+    reason} of those that failed, or None if SIGINT (Ctrl-C) or SIGTERM stopped the sweep: then
+    every running trial saved its state first. On a cluster every node must see runs_dir, where
+    the trials write: SweepError (nothing started) if one does not."""
+    import ray
+
     if __name__ != "__main__":  # workers cannot import this module by name: send its code
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    if not ray.is_initialized():
+        start_ray(ray, address)
+    if address is not None:
+        os.makedirs(runs_dir, exist_ok=True)
+        blind = nodes_not_seeing(ray, os.path.abspath(runs_dir))
+        if blind:
+            raise SweepError(f"--runs-dir {runs_dir} is not shared with the Ray node(s) "
+                             f"{', '.join(blind)}: mount it at the same path on every node")
     scheduler = Scheduler(ray, retries, Progress(total, total - len(trials)), say)
     if not scheduler.has_gpu and any(trial.gpus for trial in trials):
         say("no GPU in the Ray cluster: the trials run on CPU")
@@ -747,7 +809,8 @@ def main(argv=None):
                              "runs)")
     parser.add_argument("--address", default=None,
                         help="a running Ray cluster (`ray start --head`): its address or auto; "
-                             "default: a Ray instance on this machine")
+                             "every node must see --runs-dir (checked at start); default: a new "
+                             "Ray instance on this machine")
     parser.add_argument("--retries", type=int, default=3,
                         help="attempts after the first before a trial is reported failed")
     parser.add_argument("--progress-every", type=float, default=60,
@@ -781,8 +844,13 @@ def main(argv=None):
         return 0
     failed = {}
     if todo and not args.report:
-        failed = run_on_ray(todo, len(trials), args.address, args.retries, args.progress_every,
-                            say=lambda text: print(text, flush=True))
+        try:
+            failed = run_on_ray(todo, len(trials), args.address, args.retries,
+                                args.progress_every, say=lambda text: print(text, flush=True),
+                                runs_dir=args.runs_dir)
+        except SweepError as error:
+            print(f"sweep.py: error: {error}", file=sys.stderr)
+            return 2
         if failed is None:
             print("stopped; the same command continues the sweep", flush=True)
             return 130

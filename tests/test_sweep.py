@@ -274,13 +274,12 @@ def test_latest_row_skips_nothing_and_refuses_a_half_written_line(tmp_path):
     assert sweep.latest_row(str(tmp_path / "none.csv")) is None
 
 
-def test_a_stop_file_stops_only_the_sweep_that_wrote_it(tmp_path):
-    stop = tmp_path / "sweep.stop"
-    stop.write_text("a sweep that was killed")
-    assert not sweep.stop_requested(str(tmp_path), "this sweep")
-    assert not stop.exists()
-    stop.write_text("this sweep")
-    assert sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, "this sweep") is None
+def test_an_attempt_of_a_stopped_sweep_starts_no_trainer(tmp_path, local_ray):
+    flag = ray.remote(sweep.StopFlag).remote()
+    assert not sweep.stop_requested(flag)
+    ray.get(flag.stop.remote())
+    code, summary, _ = sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, flag)
+    assert code is None and summary == {}
     assert not (tmp_path / "sweep.log").exists()  # no trainer was started
 
 
