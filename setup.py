@@ -1,5 +1,6 @@
 """Builds the C++ extension replay_ext._rank_heap and lists the docs a wheel installs; everything
-else is in pyproject.toml."""
+else is in pyproject.toml. The extension is optional: without a C++17 compiler the install still
+succeeds, with a warning, and everything but --prioritized works (replay_ext/__init__.py)."""
 import glob
 import sys
 
@@ -18,6 +19,7 @@ setup(
             include_dirs=["replay_ext"],
             cxx_std=17,
             extra_compile_args=extra_compile_args,
+            optional=True,
         )
     ],
     data_files=[

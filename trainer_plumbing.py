@@ -227,6 +227,11 @@ def validate(args):
                          "--double-bug for the original project's target")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available")
+    if args.prioritized:
+        try:
+            import replay_ext  # noqa: F401 (the compiled heap, optional in setup.py)
+        except ImportError as error:
+            raise ValueError(f"--prioritized: {error}") from None
     if args.tensorboard:
         try:
             from torch.utils import tensorboard  # noqa: F401 (binds no local 'torch')

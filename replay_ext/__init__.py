@@ -22,7 +22,16 @@ samples exactly as the original would. Pickling (protocol 2 or higher) is built 
 update_priorities(), sample() and sort() release the GIL; an internal mutex makes a heap safe
 to share between threads. Bad input raises ValueError; an id outside [0, capacity) raises
 IdOutOfRangeError, which is both an IndexError and a ValueError. See README.md.
+
+The extension is optional in setup.py: built without a compiler, importing this package raises
+ImportError saying how to get it (the trainer says it in one line for --prioritized).
 """
-from ._rank_heap import IdOutOfRangeError, RankBasedHeap, Sample
+try:
+    from ._rank_heap import IdOutOfRangeError, RankBasedHeap, Sample
+except ImportError as error:  # the install found no C++17 compiler and left the heap out
+    raise ImportError(
+        "the compiled heap replay_ext._rank_heap is missing (the install found no C++17 "
+        "compiler): install one (Linux: g++; macOS: xcode-select --install; Windows: Visual "
+        "Studio Build Tools) and run pip install -e . again") from error
 
 __all__ = ["RankBasedHeap", "Sample", "IdOutOfRangeError"]
