@@ -26,6 +26,7 @@ setup(
         (DOCS, ["README.md", "tutorial.md"]),
         (f"{DOCS}/exercises", sorted(glob.glob("exercises/*.md"))),
         (f"{DOCS}/docs", sorted(glob.glob("docs/*.png") + glob.glob("docs/*.gif"))),
-        (f"{DOCS}/results", ["results/README.md", *sorted(glob.glob("results/*.png"))]),
+        (f"{DOCS}/results", ["results/README.md", "results/archive.md",
+                             *sorted(glob.glob("results/*.png"))]),
     ],
 )

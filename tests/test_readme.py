@@ -129,3 +129,67 @@ def test_the_shipped_agents_load_and_drive(dqn, tmp_path, name):
     summary = dqn.main(["--eval", str(path), "--episodes", "1", "--eval-laps", "1",
                         "--gif", str(gif), "--gif-steps", "5", "--threads", "1"])
     assert summary["total"]["episodes"] == 1 and gif.stat().st_size > 0
+
+
+# The docs as references: the README in a student's order, results/ within its size, every
+# relative link and #anchor resolving, no dates where the text states what is true now.
+DOCS = ["README.md", "results/README.md", "results/archive.md", "BENCHMARKS.md",
+        "experiments/README.md", "CHANGELOG.md", "tutorial.md", "exercises/README.md"]
+
+
+def headings(text):
+    """The markdown headings outside code blocks."""
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    return re.findall(r"^#+ (.+)$", text, flags=re.M)
+
+
+def github_anchor(heading):
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_the_readme_reads_in_a_students_order():
+    order = ["Install and train", "How to read it", "The exercises and the lab",
+             "Watch an agent drive", "Reference", "What a run produces", "Evaluate your own run",
+             "The env in your own code", "Stable-Baselines3 as a peer", "Sweeps",
+             "How long things take"]
+    found = headings(README)
+    missing = [name for name in order if name not in found]
+    assert not missing, f"README.md lacks the sections {missing}"
+    assert sorted(order, key=found.index) == order, f"README.md's sections are out of order: {found}"
+
+
+@pytest.mark.parametrize("name", ["README.md", "experiments/README.md", "results/README.md"])
+def test_pages_that_state_what_is_true_now_carry_no_dates(name):
+    dates = re.findall(r"\b20\d\d-\d\d-\d\d\b", (ROOT / name).read_text())
+    assert not dates, f"{name} names dates {dates}: they belong in BENCHMARKS.md's column"
+
+
+def test_the_results_page_is_at_most_5000_words():
+    words = len((ROOT / "results" / "README.md").read_text().split())  # as wc -w counts
+    assert words <= 5000, f"results/README.md has {words} words: move detail to archive.md"
+
+
+def test_benchmarks_open_with_one_table_of_todays_figures():
+    text = (ROOT / "BENCHMARKS.md").read_text()
+    first = text.split("\n## ")[0]
+    header = re.search(r"^\| (.+) \|$", first, flags=re.M).group(1)
+    assert [cell.strip() for cell in header.split("|")] == [
+        "what", "number", "peer", "command", "machine, date"]
+
+
+@pytest.mark.parametrize("name", DOCS)
+def test_relative_links_and_their_anchors_resolve(name):
+    page = ROOT / name
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    bad = []
+    for link in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"[a-z]+://|mailto:", link):
+            continue
+        path, _, anchor = link.partition("#")
+        target = (page.parent / path).resolve() if path else page
+        if not target.exists():
+            bad.append(f"{link}: no such file")
+        elif anchor and target.suffix == ".md" and anchor not in {
+                github_anchor(h) for h in headings(target.read_text())}:
+            bad.append(f"{link}: no such section")
+    assert not bad, f"{name}: {bad}"
