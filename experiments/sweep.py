@@ -338,12 +338,15 @@ class StopFlag:
 
 
 def stop_requested(stop_flag):
-    """Whether the sweep asked its trials to stop (or is gone: its driver died with the flag)."""
+    """Whether the sweep asked its trials to stop, or is gone (its driver died with the flag);
+    a flag too busy to answer within a minute has not asked."""
     import ray
 
     try:
         return ray.get(stop_flag.is_set.remote(), timeout=60)
-    except (ray.exceptions.RayError, TimeoutError):
+    except ray.exceptions.GetTimeoutError:
+        return False
+    except ray.exceptions.RayError:
         return True
 
 

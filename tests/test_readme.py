@@ -155,7 +155,7 @@ def test_the_readme_reads_in_a_students_order():
     found = headings(README)
     missing = [name for name in order if name not in found]
     assert not missing, f"README.md lacks the sections {missing}"
-    assert sorted(order, key=found.index) == order, f"README.md's sections are out of order: {found}"
+    assert sorted(order, key=found.index) == order, f"README.md's sections out of order: {found}"
 
 
 @pytest.mark.parametrize("name", ["README.md", "experiments/README.md", "results/README.md"])
