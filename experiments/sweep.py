@@ -338,16 +338,16 @@ class StopFlag:
 
 
 def stop_requested(stop_flag):
-    """Whether the sweep asked its trials to stop, or is gone (its driver died with the flag);
+    """Whether the sweep asked its trials to stop, or is gone (the flag died with its driver);
     a flag too busy to answer within a minute has not asked."""
     import ray
 
     try:
         return ray.get(stop_flag.is_set.remote(), timeout=60)
+    except ray.exceptions.RayActorError:
+        return True
     except ray.exceptions.GetTimeoutError:
         return False
-    except ray.exceptions.RayError:
-        return True
 
 
 def run_attempt(folder, flags, threads, device, attempt, stop_flag):
@@ -457,6 +457,7 @@ class Scheduler:
         self.ray, self.retries, self.progress, self.say = ray, retries, progress, say
         self.has_gpu = ray.cluster_resources().get("GPU", 0) > 0
         self.stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
+        ray.get(self.stop_flag.is_set.remote())  # alive before any attempt asks it
         self.task = ray.remote(run_attempt)
         self.attempts, self.running, self.failed, self.submitted = {}, {}, {}, {}
 

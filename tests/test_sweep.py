@@ -275,7 +275,9 @@ def test_latest_row_skips_nothing_and_refuses_a_half_written_line(tmp_path):
 
 
 def test_an_attempt_of_a_stopped_sweep_starts_no_trainer(tmp_path, local_ray):
+    ray.cloudpickle.register_pickle_by_value(sweep)  # as run_on_ray: workers cannot import it
     flag = ray.remote(sweep.StopFlag).remote()
+    assert not ray.get(flag.is_set.remote())  # started (on a busy machine that takes a while)
     assert not sweep.stop_requested(flag)
     ray.get(flag.stop.remote())
     code, summary, _ = sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, flag)
