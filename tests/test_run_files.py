@@ -5,6 +5,7 @@ import csv
 import os
 import pickle
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -84,9 +85,7 @@ def flip_a_byte(path, offset):
 
 
 def copy_run(source, target):
-    target.mkdir()
-    for name in os.listdir(source):
-        (target / name).write_bytes((source / name).read_bytes())
+    shutil.copytree(source, target)  # with its subfolder drives/
 
 
 @pytest.mark.parametrize("name", ["last.pt", "resume.pt", "replay_frames_240.npy"])
