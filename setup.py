@@ -1,5 +1,6 @@
 """Builds the C++ extension replay_ext._rank_heap and lists the docs a wheel installs; everything
-else is in pyproject.toml."""
+else is in pyproject.toml. The extension is optional: without a C++17 compiler the install still
+succeeds, with a warning, and everything but --prioritized works (replay_ext/__init__.py)."""
 import glob
 import sys
 
@@ -18,12 +19,14 @@ setup(
             include_dirs=["replay_ext"],
             cxx_std=17,
             extra_compile_args=extra_compile_args,
+            optional=True,
         )
     ],
     data_files=[
         (DOCS, ["README.md", "tutorial.md"]),
         (f"{DOCS}/exercises", sorted(glob.glob("exercises/*.md"))),
         (f"{DOCS}/docs", sorted(glob.glob("docs/*.png") + glob.glob("docs/*.gif"))),
-        (f"{DOCS}/results", ["results/README.md", *sorted(glob.glob("results/*.png"))]),
+        (f"{DOCS}/results", ["results/README.md", "results/archive.md",
+                             *sorted(glob.glob("results/*.png"))]),
     ],
 )
