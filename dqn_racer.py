@@ -713,10 +713,11 @@ def greedy_policy(q_net, device):
     return policy
 
 
-def greedy_evaluation(q_net, args, device, gif=""):
+def greedy_evaluation(q_net, args, device, gif="", gif_steps=None):
     """During training: the totals of the paper's test and the diverse one (gif: the first diverse
     episode only, drawn), own env, seeds from args.eval_seed, no global RNG: the run goes on."""
     eval_args = dataclasses.replace(args, seed=args.eval_seed, json="", gif=gif,
+                                    gif_steps=gif_steps or args.gif_steps,
                                     episodes=1 if gif else args.episodes)
     return {starts: drive_episodes(dataclasses.replace(eval_args, eval_starts=starts),
                                    greedy_policy(q_net, device), "training", quiet=True)["total"]

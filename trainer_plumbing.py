@@ -874,6 +874,7 @@ DIVERSE_COLUMNS = ("mean_turns_completed", "episodes_with_a_lap", "laps_driven",
                    "crashes_per_lap", "mean_speed")
 EVALUATIONS = ("step", *LINE_COLUMNS, *(f"diverse_{name}" for name in DIVERSE_COLUMNS))
 DRIVES = "drives"  # in the run folder: drives/step_<N>.gif, the drive of each evaluation
+DRIVE_STEPS = 50  # frames of such a drive: 10 s of game time, a few seconds of work
 
 
 class CsvLog:
@@ -1071,10 +1072,11 @@ class RunFolder:
 
     def write_drive(self, evaluate, step):
         """drives/step_<step>.gif: the evaluation's first diverse episode driven again with its
-        Q-values drawn (--gif-steps frames at most). Its own env and seed: the run is unchanged."""
+        Q-values drawn (its first DRIVE_STEPS frames). Its own env and seed: the run is
+        unchanged."""
         os.makedirs(os.path.join(self.dir, DRIVES), exist_ok=True)
         path = os.path.join(self.dir, DRIVES, f"step_{step}.gif")
-        evaluate(gif=path)
+        evaluate(gif=path, gif_steps=DRIVE_STEPS)
         return path
 
     def save_checkpoint(self, state):

@@ -196,7 +196,8 @@ def draw(groups, estimates, path):
             axes[-1].plot(taus, profiles[name], color=f"C{row}", label=name)
     axes[-1].set_xlabel("held-out laps of the final weights (tau)")
     axes[-1].set_ylabel("share of runs above tau")
-    axes[-1].legend(fontsize=7)
+    if profiles:
+        axes[-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

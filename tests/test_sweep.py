@@ -446,17 +446,19 @@ def test_a_short_row_in_a_trials_evaluations_is_one_line_and_exit_2(tmp_path, ca
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="run folders are locked with fcntl")
-def test_a_trial_whose_folder_another_writer_holds_is_refused_at_once(tmp_path):
+def test_a_trial_whose_folder_another_writer_holds_is_refused_at_once(tmp_path, local_ray):
     """A second copy of a sweep: its trial's trainer finds the run folder held by the first's
     and ends with exit 2 and one line, before it writes anything into the folder."""
     import fcntl
 
+    ray.cloudpickle.register_pickle_by_value(sweep)  # as run_on_ray: workers cannot import it
     spec = write(tmp_path, "tiny.toml", TINY)
     trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
     os.makedirs(trial.folder)
+    flag = ray.remote(sweep.StopFlag).remote()  # the second sweep's, never set
     with open(os.path.join(trial.folder, "lock"), "a") as held:
         fcntl.flock(held, fcntl.LOCK_EX)  # as the first sweep's trainer holds it
-        code = sweep.run_attempt(trial.folder, trial.flags, 1, "cpu", 1, "second sweep")
+        code, _, _ = sweep.run_attempt(trial.folder, trial.flags, 1, "cpu", 1, flag)
     assert code == 2
     assert "in use" in sweep.last_words(trial.folder)
     assert sorted(os.listdir(trial.folder)) == ["lock", "sweep.log"]

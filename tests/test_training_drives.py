@@ -10,8 +10,7 @@ import trainer_plumbing as plumbing
 
 TINY = ["--track", "easy", "--obs-size", "36", "--replay-size", "500", "--learning-starts",
         "100", "--eps-decay-steps", "200", "--max-episode-steps", "60", "--eval-every", "100",
-        "--episodes", "2", "--eval-laps", "1", "--threads", "1", "--total-steps", "300",
-        "--gif-steps", "30"]
+        "--episodes", "2", "--eval-laps", "1", "--threads", "1", "--total-steps", "300"]
 
 
 def rows(path, leave_out=("steps_per_second",)):
@@ -27,7 +26,9 @@ def test_every_evaluation_leaves_a_drive_and_the_drives_change_nothing(dqn, tmp_
     assert gifs == ["step_200.gif", "step_300.gif"], "one drive per evaluation (steps 200, 300)"
     for name in gifs:
         with Image.open(run / "drives" / name) as gif:
-            assert gif.size == (480, 360) and 1 <= gif.n_frames <= 30, (name, gif.n_frames)
+            assert gif.size == (480, 360) and 1 <= gif.n_frames <= plumbing.DRIVE_STEPS, (
+                f"{name}: a short drive of at most {plumbing.DRIVE_STEPS} frames, whatever "
+                f"--gif-steps, got {gif.n_frames}")
 
     monkeypatch.setattr(plumbing.RunFolder, "write_drive", lambda self, evaluate, step: None)
     dqn.main([*TINY, "--runs-dir", str(tmp_path), "--run-name", "no_drives"])
