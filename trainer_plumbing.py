@@ -997,7 +997,11 @@ class RunFolder:
         self.state.env.close()
 
     def report(self, finite):
+        """The run's closing line: what happened, and the command to go on with, in the form
+        the run was started (python dqn_racer.py, dqn-racer or python exercises/my_copy.py)."""
         summary = self.summary
+        trainer = getattr(sys.modules.get(type(self.state).__module__), "__file__", None)
+        command = started_command(sys.argv[0], trainer or "dqn_racer.py", os.getcwd())
         if self.diverged:
             kept = ("saved the last good state" if finite else
                     "the weights are not finite, so the last checkpoint is kept")
@@ -1005,13 +1009,26 @@ class RunFolder:
                   f"{self.dir} (try a lower --learning-rate or --max-grad-norm)", file=sys.stderr)
         elif self.stop_signal:
             print(f"interrupted by {self.stop_signal}: saved the run at step {summary['step']}; "
-                  f"continue with python dqn_racer.py --resume {self.dir}")
+                  f"continue with {command} --resume {self.dir}")
         else:
             rss = summary["peak_rss_mb"]
             memory = "" if rss is None else f", peak memory {rss:.0f} MiB"
             print(f"trained {summary['step']} steps in {summary['wall_seconds'] / 60:.1f} min"
-                  f"{memory}; drive it: python dqn_racer.py --eval "
-                  f"{os.path.join(self.dir, 'best.pt')}")
+                  f"{memory}; drive it: {command} --eval {os.path.join(self.dir, 'best.pt')}")
+
+
+def started_command(argv0, trainer_file, cwd):
+    """The command that started this run, to be typed again: `dqn-racer` for the console
+    command, else `python` and the trainer's file (dqn_racer.py, a student's copy), relative to
+    cwd where it lies inside it. argv0 is sys.argv[0]; under pytest it names pytest, not the
+    trainer, hence the trainer's own file."""
+    if os.path.splitext(os.path.basename(argv0))[0] == "dqn-racer":
+        return "dqn-racer"
+    try:
+        relative = os.path.relpath(trainer_file, cwd)
+    except ValueError:  # Windows: another drive
+        relative = os.pardir
+    return f"python {trainer_file if relative.startswith(os.pardir) else relative}"
 
 
 def exit_code(summary):
