@@ -1,9 +1,15 @@
 """Shared fixtures. `pytest --impl exercises/my_copy.py` grades a student's copy of the trainer.
 
+A copy kept outside the repository is graded with `pytest --impl=PATH` (with "="), run in the
+repository: pytest reads this file, which adds --impl, only from the folders of the paths on
+its command line, and with "=" the copy's path is not taken for one.
+
 Every test that exercises the trainer asks for the `dqn` fixture instead of importing
 `dqn_racer` directly, so the same tests grade a copy. With --impl, only those tests run (the
-simulator's and the heap's do not depend on the copy), and a test that reaches an exercise not
-written yet fails with one line, "Exercise N not done yet: ...", instead of a traceback.
+simulator's and the heap's do not depend on the copy; nor does NOT_GRADED), the exercises
+first; an exercise not written yet fails its own test with one line, "Exercise N not done yet:
+...", instead of a traceback, and every other test that reaches it is skipped ("needs
+Exercise N"), so the first lines a student reads are the exercises' in their order.
 `pytest --bug NAME` switches one of the original project's silent bugs back on in the module
 under test (trainer_plumbing.SILENT_BUGS) to see which tests catch it.
 """
@@ -23,6 +29,12 @@ from make_starter import exercises  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent
 NOT_DONE = re.compile(r"^Exercise (\d+)(.*)$", re.S)
+# Tests of the trainer that --impl leaves out: they test the plumbing, not the exercises, and
+# would make grading a finished copy take minutes.
+NOT_GRADED = {
+    "test_ctrl_c_saves_and_resume_matches_uninterrupted_prioritized_run": "signals and resume "
+    "(a minute of training)",
+}
 
 
 def pytest_addoption(parser):
@@ -46,8 +58,9 @@ def pytest_collection_modifyitems(config, items):
         return
     def grades_the_copy(item):
         file = item.nodeid.split("::")[0].rsplit("/", 1)[-1]
-        return "dqn" in getattr(item, "fixturenames", ()) and re.match(r"test_(dqn_|exercises)",
-                                                                         file)
+        return ("dqn" in getattr(item, "fixturenames", ())
+                and getattr(item, "originalname", "") not in NOT_GRADED
+                and re.match(r"test_(dqn_|exercises)", file))
 
     graded = [item for item in items if grades_the_copy(item)]
     config.hook.pytest_deselected(items=[item for item in items if not grades_the_copy(item)])
@@ -56,18 +69,33 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
-    """An unwritten exercise (its NotImplementedError) is one line naming it, and a grader's
-    diagnosis one line saying what is wrong, not a traceback."""
+    """An unwritten exercise (its NotImplementedError) is one line naming it in its own test and
+    skips every other test that reaches it; a grader's diagnosis is one line saying what is
+    wrong, not a traceback."""
     outcome = yield
     report = outcome.get_result()
-    if call.excinfo is not None and call.excinfo.errisinstance(NotImplementedError):
-        match = NOT_DONE.match(str(call.excinfo.value))
-        if match:
-            report.longrepr = f"Exercise {match[1]} not done yet{match[2]}"
+    exercise_test = item.nodeid.startswith("tests/test_exercises.py")
+    match = call.excinfo and unwritten_exercise(call.excinfo.value)
+    if match and exercise_test:
+        report.longrepr = f"Exercise {match[1]} not done yet{match[2]}"
+    elif match:  # a test of the whole trainer, in its setup (a fixture's run) or its call
+        report.outcome = "skipped"
+        report.longrepr = (str(item.path), item.location[1],
+                           f"Skipped: needs Exercise {match[1]}, not done yet")
     elif call.excinfo is not None and call.excinfo.errisinstance(AssertionError) and (
-            item.nodeid.startswith("tests/test_exercises.py")):
+            exercise_test):
         # a grader's diagnosis is the whole message: no traceback through the grader's code
         report.longrepr = f"{item.callspec.id}: {str(call.excinfo.value).splitlines()[0]}"
+
+
+def unwritten_exercise(error):
+    """The match of NOT_DONE if `error` is, or was raised while handling, the NotImplementedError
+    of an exercise not written yet (pytest.raises(RuntimeError) catches one, then fails)."""
+    while error is not None:
+        if isinstance(error, NotImplementedError) and NOT_DONE.match(str(error)):
+            return NOT_DONE.match(str(error))
+        error = error.__cause__ or error.__context__
+    return None
 
 
 def load_trainer(path, name="dqn_racer_under_test"):

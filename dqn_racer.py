@@ -351,6 +351,7 @@ def n_step_returns(rewards, terminated, last, gamma):
     stops after m steps: n, or fewer at a crash (no bootstrap) or at `last` (bootstrap from the
     state reached, as (3) does at a time limit). Returns numpy (returns, discounts gamma^m,
     terminated, m), each (B,); n = 1 gives (r, gamma, terminated, 1): eqs. (3) and (4)."""
+    # Exercise 11 (eq. 10): n-step returns
     ends = (terminated > 0) | last
     ends[:, -1] = True  # the window ends after n steps at the latest
     steps = ends.argmax(axis=1) + 1
@@ -392,6 +393,7 @@ def large_margin_loss(q, demo_actions, margin):
     J_E = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = 0 for a = a_E and `margin` otherwise.
     It is 0 once the demonstrator's action a_E beats every other by at least the margin, so the
     greedy policy imitates the teacher before the TD values are right. q: (B, A) Q(s, .)."""
+    # Exercise 12 (eq. 12): the large-margin loss
     margins = torch.full_like(q, margin).scatter(1, demo_actions.unsqueeze(1), 0.0)
     q_demo = q.gather(1, demo_actions.unsqueeze(1)).squeeze(1)
     return (q + margins).max(dim=1).values - q_demo

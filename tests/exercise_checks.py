@@ -1,7 +1,8 @@
-"""The graders of the ten exercises (exercises/README.md). Each check_N(m) tries module m's
+"""The graders of the twelve exercises (exercises/README.md). Each check_N(m) tries module m's
 function on inputs whose answer is known and, where the result is wrong, says which classic
-mistake it matches, without giving away the formula. tests/test_exercises.py runs them on the
-module under test; tests/test_exercise_kit.py shows each diagnosis on a planted mistake."""
+mistake it matches, without giving away the formula; every message shows the inputs.
+tests/test_exercises.py runs them on the module under test; tests/test_exercise_kit.py shows
+each diagnosis on a planted mistake."""
 import copy
 import dataclasses
 
@@ -18,16 +19,30 @@ def as_numpy(value):
     return value.detach().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
 
 
+def shown(value):
+    """A number or an array as a student would write it: 0.5, [1, 0], [[1, 2], [3, 4]]."""
+    value = as_numpy(value)
+    if value.ndim == 0:
+        return f"{float(value):.4g}"
+    return "[" + ", ".join(shown(part) for part in value) + "]"
+
+
+def call(function, **inputs):
+    """`function(name value, ...)`: what a grader tried, inputs included."""
+    return f"{function}({', '.join(f'{name} {shown(value)}' for name, value in inputs.items())})"
+
+
 def grade(got, expected, mistakes, what):
-    """Fail with the diagnosis of the first mistake `got` matches, or a general message."""
+    """Fail with the diagnosis of the first mistake `got` matches, or a general message; `what`
+    names the call and its inputs (call())."""
     got = as_numpy(got)
     if close(got, expected):
         return
     for wrong, diagnosis in mistakes:
         if close(got, wrong):
             raise AssertionError(f"{what}: {diagnosis}")
-    raise AssertionError(f"{what}: got {np.round(got, 4).tolist()} on a hand-computed example, "
-                         f"expected {np.round(np.asarray(expected), 4).tolist()}")
+    raise AssertionError(f"{what}: got {shown(np.round(got, 4))} on this hand-computed example, "
+                         f"expected {shown(np.round(np.asarray(expected), 4))}")
 
 
 T = torch.tensor
@@ -35,68 +50,72 @@ T = torch.tensor
 
 def check_1(m):
     """q_learning_target, eqs. (2)/(3)."""
-    rewards, terminated = T([1.0, 0.0, -1.0]), T([0.0, 1.0, 0.0])
-    next_q = T([[1.0, 2.0], [3.0, 4.0], [5.0, -6.0]])
-    got = m.q_learning_target(rewards, terminated, 0.9, next_q)
-    grade(got, [2.8, 0.0, 3.5], [
+    inputs = {"rewards": T([1.0, 0.0, -1.0]), "terminated": T([0.0, 1.0, 0.0]), "gamma": 0.9,
+              "next_q_target": T([[1.0, 2.0], [3.0, 4.0], [5.0, -6.0]])}
+    grade(m.q_learning_target(**inputs), [2.8, 0.0, 3.5], [
         ([2.8, 3.6, 3.5], "a transition that ended its episode (terminated = 1) still "
                           "bootstraps from Q^(s'): its target must be its reward alone"),
         ([1.9, 0.0, -0.1], "your target takes the mean over actions; eq. (3) takes the best "
                            "next action's value"),
         ([1.9, 0.0, -6.4], "your target takes the worst next action's value, not the best"),
         ([3.0, 0.0, 4.0], "your target ignores the discount gamma"),
-    ], "q_learning_target")
-    truncated = m.q_learning_target(T([1.0]), T([0.0]), 0.5, T([[4.0, 2.0]]))
-    grade(truncated, [3.0], [], "q_learning_target on a step cut off by a time limit")
+    ], call("q_learning_target", **inputs))
+    cut = {"rewards": T([1.0]), "terminated": T([0.0]), "gamma": 0.5,
+           "next_q_target": T([[4.0, 2.0]])}
+    grade(m.q_learning_target(**cut), [3.0], [],
+          call("q_learning_target", **cut) + " (a step cut off by a time limit)")
 
 
 def check_2(m):
-    """UniformReplay._frame_numbers: states at episode starts repeat the first frame."""
+    """UniformReplay._frame_numbers: states at episode starts repeat the first frame. Only
+    frames that can end a sampled transition are asked (never an episode's first frame: _valid
+    rejects those), so a walk that also stops at k itself is right too."""
     replay = m.UniformReplay(20, (1, 1, 1), history=3, seed=0)
     for k in range(12):
         replay.add(np.full((1, 1, 1), k, np.uint8), 0, 0.0, False, episode_start=k in (0, 5))
-    k = np.array([6, 8, 2, 5])
-    got = np.asarray(replay._frame_numbers(k))
-    expected = [[6, 5, 5, 5], [8, 7, 6, 5], [2, 1, 0, 0], [5, 4, 3, 2]]
-    wrong_walk = [[6, 5, 4, 3], [8, 7, 6, 5], [2, 1, 0, -1], [5, 4, 3, 2]]
-    grade(got, expected, [
-        (wrong_walk, "your walk back crosses episode starts: at an episode's first frame the "
-                     "state must repeat that frame, not reach into the episode before"),
+    k = np.array([6, 8, 2, 1, 11])
+    expected = [[6, 5, 5, 5], [8, 7, 6, 5], [2, 1, 0, 0], [1, 0, 0, 0], [11, 10, 9, 8]]
+    crossing = [[6, 5, 4, 3], [8, 7, 6, 5], [2, 1, 0, -1], [1, 0, -1, -2], [11, 10, 9, 8]]
+    grade(replay._frame_numbers(k), expected, [
+        (crossing, "your walk back crosses episode starts: at an episode's first frame the "
+                   "state must repeat that frame, not reach into the episode before"),
         (np.asarray(expected)[:, ::-1], "your columns are oldest first; column 0 must be s' "
                                         "'s newest frame, k itself"),
-    ], "UniformReplay._frame_numbers (history 3, episodes starting at frames 0 and 5)")
+    ], call("UniformReplay._frame_numbers", k=k) + " with history 3, frames 0-11 stored, "
+       "episodes starting at frames 0 and 5")
 
 
 def check_3(m):
     """double_dqn_target, eq. (4)."""
-    rewards, terminated = T([0.0, 1.0, 2.0]), T([0.0, 0.0, 1.0])
-    online = T([[1.0, 5.0], [3.0, 0.0], [0.0, 9.0]])
-    target = T([[10.0, 2.0], [4.0, 8.0], [7.0, 7.0]])
-    got = m.double_dqn_target(rewards, terminated, 1.0, online, target)
-    grade(got, [2.0, 5.0, 2.0], [
+    inputs = {"rewards": T([0.0, 1.0, 2.0]), "terminated": T([0.0, 0.0, 1.0]), "gamma": 1.0,
+              "next_q_online": T([[1.0, 5.0], [3.0, 0.0], [0.0, 9.0]]),
+              "next_q_target": T([[10.0, 2.0], [4.0, 8.0], [7.0, 7.0]])}
+    grade(m.double_dqn_target(**inputs), [2.0, 5.0, 2.0], [
         ([10.0, 9.0, 2.0], "your target equals eq. (3): the target net chose the next action. "
                            "In eq. (4) the net that chooses is not the net that values"),
         ([5.0, 4.0, 2.0], "your target values the next action with the online net; in eq. (4) "
                           "one net chooses and the other one values"),
         ([2.0, 5.0, 9.0], "a transition that ended its episode (terminated = 1) still "
                           "bootstraps: its target must be its reward alone"),
-        ([8.0, 9.0, 2.0], "your target picks the action with the target net and values it with "
+        ([1.0, 1.0, 2.0], "your target picks the action with the target net and values it with "
                           "the online net: the roles are swapped"),
-    ], "double_dqn_target")
-    ties = m.double_dqn_target(T([0.0]), T([0.0]), 1.0, T([[2.0, 2.0]]), T([[1.0, 3.0]]))
-    grade(ties, [1.0], [([3.0], "on a tie of the online values the lowest action index must "
-                                "be chosen (torch.argmax does)")], "double_dqn_target on a tie")
+    ], call("double_dqn_target", **inputs))
+    ties = {"rewards": T([0.0]), "terminated": T([0.0]), "gamma": 1.0,
+            "next_q_online": T([[2.0, 2.0]]), "next_q_target": T([[1.0, 3.0]])}
+    grade(m.double_dqn_target(**ties), [1.0], [
+        ([3.0], "on a tie of the online values the lowest action index must be chosen "
+                "(torch.argmax does)")], call("double_dqn_target", **ties) + " (a tie)")
 
 
 def check_4(m):
     """td_errors, eq. (6)."""
-    got = m.td_errors(T([1.0, -2.0, 0.5, 4.0]), T([3.0, -1.0, 0.5, 1.0]))
-    grade(got, [-2.0, -1.0, 0.0, 3.0], [
+    inputs = {"targets": T([1.0, -2.0, 0.5, 4.0]), "q_taken": T([3.0, -1.0, 0.5, 1.0])}
+    grade(m.td_errors(**inputs), [-2.0, -1.0, 0.0, 3.0], [
         ([2.0, 1.0, 0.0, -3.0], "your TD error has the opposite sign: eq. (6) measures how far "
                                 "the target lies above the prediction"),
         ([2.0, 1.0, 0.0, 3.0], "your TD error is an absolute value; eq. (6) keeps its sign "
                                "(prioritized replay takes |delta| itself)"),
-    ], "td_errors(targets [1, -2, 0.5, 4], Q(s, a) [3, -1, 0.5, 1])")
+    ], call("td_errors", **inputs))
 
 
 def losses_at(loss, xs, weights=None):
@@ -109,7 +128,7 @@ XS = [0.0, 0.5, -0.5, 1.0, 2.0, -3.0]
 
 def check_loss(loss, name, expected, mistakes):
     """A loss of single samples XS against known answers, then of a batch: mean and weights."""
-    grade(losses_at(loss, XS), expected, mistakes, f"{name} of one sample x in {XS}")
+    grade(losses_at(loss, XS), expected, mistakes, f"{name} of one sample x in {shown(XS)}")
     check_weights_and_mean(loss, name, [expected[1], expected[4]])
 
 
@@ -140,29 +159,36 @@ def check_weights_and_mean(loss, name, values):
     """values: the loss of x = 0.5 and of x = 2 alone."""
     x = T([0.5, 2.0])
     grade(float(loss(x)), np.mean(values), [
-        (np.sum(values), "average over the batch, do not sum")], f"{name} of the batch [0.5, 2]")
-    weighted = float(loss(x, T([2.0, 0.0])))
-    grade(weighted, values[0], [(np.mean(values), "your loss ignores the importance weights")],
-          f"{name} of the batch [0.5, 2] with weights [2, 0]")
+        (np.sum(values), "average over the batch, do not sum")], call(name, delta=x))
+    weights = T([2.0, 0.0])
+    grade(float(loss(x, weights)), values[0], [
+        (np.mean(values), "your loss ignores the importance weights")],
+        call(name, delta=x, weights=weights))
 
 
 def check_7(m):
     """importance_weights of rank-based prioritized replay."""
-    ranks = np.array([1, 2, 4, 7])
-    got = m.importance_weights(ranks, 0.7, 0.5)
-    expected = (ranks / 7.0) ** 0.35
+    ranks, alpha, beta = np.array([1, 2, 4, 7]), 0.7, 0.5
+    got = m.importance_weights(ranks, alpha, beta)
+    expected = (ranks / 7.0) ** (alpha * beta)
+    p = ranks ** -alpha / np.sum(ranks ** -alpha)  # P(i) over the batch, as a student may write
     inverted = "rank 1, the most often replayed transition, must get the smallest weight"
+    what = call("importance_weights", ranks=ranks, alpha=alpha, beta=beta)
     grade(got, expected, [
         (1 / expected, f"{inverted}; yours gets the largest"),
         ((1 / ranks) ** 0.35, f"{inverted}; yours gets the largest"),
+        ((len(ranks) * p) ** -beta, "your weights are (N P(i))^-beta as written, without the "
+                                    "division by max_j w_j: the largest weight of a batch must "
+                                    "be exactly 1"),
         (ranks ** 0.35, "the largest weight of a batch must be exactly 1 (normalise by it)"),
         ((ranks / 7.0) ** 0.5, "your weights ignore alpha"),
         ((ranks / 7.0) ** 0.7, "your weights ignore beta"),
-    ], "importance_weights(ranks [1, 2, 4, 7], alpha 0.7, beta 0.5)")
-    got = np.asarray(got)
-    assert got.dtype == np.float32, "importance_weights must return float32 (the batch's dtype)"
+    ], what)
+    assert np.asarray(got).dtype == np.float32, (
+        f"{what}: importance_weights must return float32 (the batch's dtype)")
     assert float(np.max(m.importance_weights(np.array([3, 5]), 0.7, 1.0))) == 1.0, (
-        "importance_weights: the largest weight of a batch must be exactly 1")
+        "importance_weights(ranks [3, 5], alpha 0.7, beta 1): the largest weight of a batch "
+        "must be exactly 1")
 
 
 def check_8(m):
@@ -179,14 +205,17 @@ def check_8(m):
 
 def check_9(m):
     """linear_epsilon: from start to end over decay_steps, then constant."""
-    what = "linear_epsilon(step 0, 50, 100, 300; start 1, end 0.1, decay_steps 100)"
-    got = [m.linear_epsilon(step, 1.0, 0.1, 100) for step in (0, 50, 100, 300)]
-    if got[3] < 0.1 - 1e-9:
-        raise AssertionError(f"{what}: your epsilon keeps falling after decay_steps ({got[3]:.3f} "
-                             f"at step 300; the original project's bug): it must stay at end")
-    grade(got, [1.0, 0.55, 0.1, 0.1], [
-        ([0.1, 0.55, 1.0, 1.0], "your epsilon rises; it falls from start to end"),
-        ([1.0, 0.5, 0.0, 0.0], "your epsilon ends at 0, not at end"),
+    steps = (0, 50, 100, 150, 300)
+    what = "linear_epsilon(step 0, 50, 100, 150, 300; start 1, end 0.1, decay_steps 100)"
+    got = [m.linear_epsilon(step, 1.0, 0.1, 100) for step in steps]
+    grade(got, [1.0, 0.55, 0.1, 0.1, 0.1], [
+        ([1.0, 0.55, 0.1, -0.35, -1.7], "your epsilon keeps falling after decay_steps and turns "
+                                        "negative (the original project's bug): it must stay "
+                                        "at end"),
+        ([1.0, 0.55, 0.1, 0.0, 0.0], "your epsilon falls past end after decay_steps and stops "
+                                     "at 0 (a clamp at 0): it must stop at end and stay there"),
+        ([0.1, 0.55, 1.0, 1.0, 1.0], "your epsilon rises; it falls from start to end"),
+        ([1.0, 0.5, 0.0, 0.0, 0.0], "your epsilon ends at 0, not at end"),
     ], what)
 
 
@@ -215,11 +244,13 @@ def flat_weights(q_net):
 
 
 def learn_outcome(learn, m, **changes):
-    """Two learning steps on the same batch: their stats and the weights after them."""
+    """Two learning steps on the same batch: their stats, the online net's weights after them,
+    and whether the target net is still the one learn was given."""
     q_net, target_net, optimizer, batch, args = learn_setting(m, **changes)
+    target_before = flat_weights(target_net)
     stats = [learn(q_net, target_net, optimizer, batch, args, torch.device("cpu"))
              for _ in range(2)]
-    return stats, flat_weights(q_net)
+    return stats, flat_weights(q_net), np.array_equal(flat_weights(target_net), target_before)
 
 
 def check_10(m, reference):
@@ -229,9 +260,13 @@ def check_10(m, reference):
                 ({"loss": "paper"}, "--loss paper"), ({"prioritized": True}, "--prioritized"),
                 ({"max_grad_norm": 0.01}, "--max-grad-norm 0.01")]
     for changes, name in settings:
-        (got_first, got_second), got_weights = learn_outcome(m.learn, m, **changes)
-        (first, second), weights = learn_outcome(reference.learn, m, **changes)
+        (got_first, got_second), got_weights, target_kept = learn_outcome(m.learn, m, **changes)
+        (first, second), weights, _ = learn_outcome(reference.learn, m, **changes)
         what = f"learn with {name}"
+        if not target_kept:
+            raise AssertionError(f"{what}: it changed the target net; learn must leave Q^ alone "
+                                 f"(the training loop copies the online net into it every C "
+                                 f"updates, --target-period, not on every step)")
         if not np.allclose(as_numpy(got_first.td_errors), as_numpy(first.td_errors), atol=1e-5):
             if np.allclose(as_numpy(got_first.td_errors), -as_numpy(first.td_errors), atol=1e-5):
                 raise AssertionError(f"{what}: the TD errors it returns have the opposite sign")
@@ -252,3 +287,111 @@ def check_10(m, reference):
                                  f"norm clipped before the step?")
         if not np.isclose(got_first.mean_q, first.mean_q, rtol=1e-5):
             raise AssertionError(f"{what}: mean_q must be the mean of Q(s, .) over the batch")
+    for bad in ("nan", "inf"):
+        check_learn_stops_on(m, float(bad))
+
+
+def check_learn_stops_on(m, bad_reward):
+    """A batch whose loss is not finite: learn must raise FloatingPointError before the step,
+    so that a run stops with exit code 1 and keeps its last good weights."""
+    q_net, target_net, optimizer, batch, args = learn_setting(m)
+    rewards = batch.rewards.copy()
+    rewards[0] = bad_reward
+    before = flat_weights(q_net)
+    what = f"learn on a batch with the reward {bad_reward} (its loss is {bad_reward})"
+    try:
+        m.learn(q_net, target_net, optimizer, batch._replace(rewards=rewards), args,
+                torch.device("cpu"))
+    except FloatingPointError:
+        if not np.array_equal(flat_weights(q_net), before, equal_nan=True):
+            raise AssertionError(f"{what}: it raised FloatingPointError after changing the "
+                                 f"weights; stop before the optimizer's step") from None
+        return
+    except Exception as error:
+        raise AssertionError(f"{what}: it raised {type(error).__name__}; a loss that is not "
+                             f"finite must raise FloatingPointError (the run stops on it with "
+                             f"exit code 1)") from None
+    raise AssertionError(f"{what}: it took the step anyway (a nan loss writes nan into the "
+                         f"weights); when the loss is not finite, raise FloatingPointError "
+                         f"before the step: the run then stops with exit code 1 and keeps its "
+                         f"last good weights")
+
+
+def check_11(m):
+    """n_step_returns, eq. (10): five windows of n = 3 steps, each with the rewards 1, 2, 3."""
+    inputs = {"rewards": np.array([[1.0, 2.0, 3.0]] * 5, np.float32),
+              "terminated": np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0], [0, 0, 1], [0, 0, 1]],
+                                     np.float32),
+              "last": np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0]], bool),
+              "gamma": 0.5}
+    what = (call("n_step_returns", **inputs) + " (row 1: a crash at step 2; row 2: a time "
+            "limit at step 1; row 3: the episode's last step is step 2, a crash follows in the "
+            "next episode)")
+    got = m.n_step_returns(**{k: v.copy() if k != "gamma" else v for k, v in inputs.items()})
+    if not isinstance(got, tuple) or len(got) != 4:
+        raise AssertionError(f"{what}: must return the four arrays (returns, discounts, "
+                             f"terminated, m)")
+    returns, discounts, terminated, steps = (as_numpy(x) for x in got)
+    grade(returns, [2.75, 2.0, 1.0, 2.0, 2.75], [
+        ([2.75, 2.75, 1.0, 2.0, 2.75], "the returns: your sum runs on past a crash (row 1): "
+                                       "nothing after a crash belongs to this episode"),
+        ([2.75, 2.0, 2.75, 2.75, 2.75], "the returns: your sum runs on past `last` (rows 2 and "
+                                        "3): at a time limit the sum stops and bootstraps"),
+        ([2.75] * 5, "the returns: your sum never stops before n steps; it must stop at a "
+                     "crash and at `last`"),
+        ([1.375, 1.0, 0.5, 1.0, 1.375], "the returns: your discount powers are one too high; "
+                                        "the first reward r_t counts in full (gamma^0)"),
+    ], what)
+    grade(terminated, [0, 1, 0, 0, 1], [
+        ([0, 0, 0, 0, 0], "terminated: a crash inside the window must end it with terminated = 1 "
+                          "(no bootstrap after a crash)"),
+        ([0, 0, 0, 1, 1], "terminated: yours is the flag of the window's last step; it must be "
+                          "the flag of the step the sum stopped at (row 1 crashes at step 2)"),
+        ([0, 1, 0, 1, 1], "terminated: row 3's crash comes after its episode ended at `last`: "
+                          "it belongs to the next episode"),
+    ], what)
+    running = terminated == 0  # a crash's discount is never used: it does not bootstrap
+    expected_discounts = np.array([0.125, 0.25, 0.5, 0.25, 0.125])
+    grade(discounts[running], expected_discounts[running], [
+        ([0.125] * 3, "discounts: yours is gamma^n for every row; after m summed rewards the "
+                      "bootstrap is discounted by gamma^m"),
+        ((expected_discounts * 2)[running], "discounts: your power is one too low (gamma^(m-1)); "
+                                            "after m rewards the bootstrap gets gamma^m"),
+        ((expected_discounts / 2)[running], "discounts: your power is one too high "
+                                            "(gamma^(m+1)); after m rewards it is gamma^m"),
+    ], what + ", the discounts of the rows that bootstrap (0, 2, 3)")
+    grade(steps, [3, 2, 1, 2, 3], [
+        ([2, 1, 0, 1, 2], "m: yours is one too low; m counts the rewards summed"),
+    ], what + ", m")
+    for name, array in (("returns", returns), ("discounts", discounts)):
+        assert array.dtype == np.float32, f"{what}: {name} must be float32 (the batch's dtype)"
+
+
+def check_12(m):
+    """large_margin_loss, eq. (12), per sample, with its gradient."""
+    q = T([[1.0, 2.0, 3.0], [1.0, 2.0, 2.5], [5.0, 0.0, 0.0], [0.0, 4.0, 1.0]],
+          requires_grad=True)
+    demo_actions, margin = torch.tensor([2, 2, 0, 0]), 0.8
+    what = call("large_margin_loss", q=q, demo_actions=demo_actions, margin=margin)
+    loss = m.large_margin_loss(q, demo_actions, margin)
+    if isinstance(loss, torch.Tensor) and loss.ndim == 0:
+        raise AssertionError(f"{what}: eq. (12) is a loss per sample: return (B,), not the "
+                             f"batch's mean or sum")
+    grade(loss, [0.0, 0.3, 0.0, 4.8], [
+        ([0.8, 0.8, 0.8, 4.8], "your margin is added to a_E too; l(a_E, a_E) = 0: only the other "
+                               "actions must beat Q(s, a_E) by the margin"),
+        ([0.8, 0.8, 0.8, 4.0], "your margin is added to a_E only; it belongs to every other "
+                               "action"),
+        ([-1.2, -0.7, -4.2, 0.0], "your loss takes the min over actions; eq. (12) takes the "
+                                  "max, the action that comes closest to beating a_E"),
+        ([0.0, -0.3, 0.0, -4.8], "your loss has the opposite sign: it must be >= 0, and 0 only "
+                                 "where a_E leads every other action by the margin"),
+        ([3.0, 2.8, 5.0, 4.8], "your loss does not subtract Q(s, a_E): it must be 0 where a_E "
+                               "leads by the margin"),
+    ], what)
+    if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
+        raise AssertionError(f"{what}: the loss must keep its gradient (no .detach(), .item() "
+                             f"or numpy): the optimizer learns from it")
+    loss.sum().backward()
+    grade(q.grad, [[0, 0, 0], [0, 1, -1], [0, 0, 0], [-1, 1, 0]], [],
+          f"{what}, the gradient of the summed loss with respect to q")
