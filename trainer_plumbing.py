@@ -391,10 +391,14 @@ SILENT_BUGS = {"double-dqn-on-s": double_dqn_on_s, "paper-loss": paper_loss_as_h
 
 
 def mystery_bug(mystery_seed):
-    """The bug --bug mystery switches on for this seed (a hash, so neighbours differ)."""
+    """The bug --bug mystery switches on for this seed. Each block of eight seeds (0-7, 8-15,
+    ...) holds each of the four bugs twice, shuffled by a hash of the block and the place in
+    it: a class given seeds 0-7 meets every bug, and cannot read them off from the order."""
     names = sorted(SILENT_BUGS)
-    digest = hashlib.sha256(f"dqn-racer mystery {mystery_seed}".encode()).digest()
-    return names[digest[0] % len(names)]
+    block, place = divmod(mystery_seed, 2 * len(names))
+    shuffled = sorted(range(2 * len(names)), key=lambda i: hashlib.sha256(
+        f"dqn-racer mystery {block} {i}".encode()).digest())
+    return names[shuffled.index(place) % len(names)]
 
 
 class silent_bug:

@@ -29,10 +29,32 @@ def rows(run_dir):
 
 def test_the_answer_key_is_the_trainers_choice():
     key = (ROOT / "exercises" / "mystery_lab_answers.md").read_text()
-    table = dict(re.findall(r"^\| (\d+) \| `([\w-]+)` \|", key, re.M))
-    assert len(table) >= 20
-    assert all(plumbing.mystery_bug(int(seed)) == bug for seed, bug in table.items())
-    assert set(table.values()) == set(plumbing.SILENT_BUGS), "every bug is some seed's mystery"
+    table = {int(seed): bug for seed, bug in re.findall(r"^\| (\d+) \| `([\w-]+)` \|", key,
+                                                        re.M)}
+    assert sorted(table) == list(range(24)), "the key lists seeds 0-23"
+    assert all(plumbing.mystery_bug(seed) == bug for seed, bug in table.items())
+
+
+def mystery_order(block):
+    return [plumbing.mystery_bug(seed) for seed in range(8 * block, 8 * block + 8)]
+
+
+def test_every_eight_mystery_seeds_hold_each_bug_twice():
+    """A class handed seeds 0-7 (or 8-15, ...) in order meets each of the four bugs twice."""
+    for block in range(125):
+        order = mystery_order(block)
+        assert sorted(order) == sorted(2 * list(plumbing.SILENT_BUGS)), (
+            f"seeds {8 * block}-{8 * block + 7} give {order}")
+
+
+def test_the_mystery_order_cannot_be_read_off():
+    """Neither a repeating pattern inside a block of eight seeds nor the same order in the next
+    block: knowing some seeds' bugs does not give away the others'."""
+    orders = [mystery_order(block) for block in range(3)]
+    assert all(order[:4] != order[4:] for order in orders), orders
+    assert all(order[0::2] != order[1::2] for order in orders), orders
+    assert orders[0] != orders[1] != orders[2] != orders[0], orders
+    assert len({order[0] for order in orders}) > 1, "seeds 0, 8 and 16 differ"
 
 
 def test_a_mystery_run_records_only_mystery_and_behaves_as_its_bug(dqn, tmp_path, capsys):
