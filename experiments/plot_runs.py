@@ -13,6 +13,15 @@ over the group's runs and a band from the lowest to the highest run. --until cut
 one step, so that short runs and the first part of long ones compare at equal steps. The script
 also prints, for each group, each run's mean of the metric over the episodes that ended in the
 last --window steps before the end. Needs the `plots` extra (matplotlib).
+
+    python experiments/plot_runs.py --metric loss --until 6000 --smooth 1 --window 1000 \
+        --out first_loss.png --group correct 'runs/lab_correct_s*' --group mystery 'runs/lab_mystery_s*'
+    python experiments/plot_runs.py --first-difference runs/lab_correct_s1 runs/lab_mystery_s1
+
+The first shows the first updates alone (learning from step 5,000; one point per episode). The
+second needs no matplotlib: it prints where two runs of the same seed part, the first episode
+whose row of metrics.csv differs and in which columns (the wall-clock steps_per_second left
+out); runs of one seed and settings agree row for row up to the first change their code makes.
 """
 import argparse
 import csv
@@ -29,18 +38,24 @@ def read_metric(run_dir, metric, until=None):
     """(steps, values) of one run's metrics.csv, skipping episodes where the metric is empty
     (loss and mean Q are empty before learning starts) and, given `until`, episodes that ended
     after that step."""
+    steps, values = [], []
+    for row in metrics_rows(run_dir):
+        if metric not in row:
+            raise ValueError(f"{os.path.join(run_dir, 'metrics.csv')}: no column {metric!r}")
+        if row[metric] != "" and (until is None or int(row["step"]) <= until):
+            steps.append(int(row["step"]))
+            values.append(float(row[metric]))
+    return np.array(steps), np.array(values)
+
+
+def metrics_rows(run_dir):
+    """The rows of a run's metrics.csv, without the wall-clock column steps_per_second."""
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.isfile(path):
         raise ValueError(f"{run_dir!r} has no metrics.csv")
-    steps, values = [], []
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            if metric not in row:
-                raise ValueError(f"{path}: no column {metric!r}")
-            if row[metric] != "" and (until is None or int(row["step"]) <= until):
-                steps.append(int(row["step"]))
-                values.append(float(row[metric]))
-    return np.array(steps), np.array(values)
+        return [{k: v for k, v in row.items() if k != "steps_per_second"}
+                for row in csv.DictReader(f)]
 
 
 def on_grid(steps, values, grid):
@@ -90,12 +105,33 @@ def window_means(run_dirs, metric, window, until=None):
     return end, means
 
 
+def first_difference(rows_a, rows_b):
+    """(number of rows the two runs share, then the first pair of rows that differ and the
+    columns in which they do, or None and None where one run's rows begin the other's)."""
+    for index, (a, b) in enumerate(zip(rows_a, rows_b)):
+        if a != b:
+            return index, (a, b), [name for name in a if a[name] != b.get(name)]
+    return min(len(rows_a), len(rows_b)), None, None
+
+
+def describe_first_difference(run_a, run_b):
+    rows_a = metrics_rows(run_a)
+    shared, pair, columns = first_difference(rows_a, metrics_rows(run_b))
+    until = f" (to step {rows_a[shared - 1]['step']})" if shared else ""
+    if pair is None:
+        return f"{run_a} and {run_b} agree on all of their {shared} common episodes{until}"
+    a, b = pair
+    parts = ", ".join(f"{name} {a[name]} / {b[name]}" for name in columns)
+    return (f"{run_a} and {run_b} agree on their first {shared} episodes{until}; the next "
+            f"differs in {parts}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--group", nargs=2, action="append", metavar=("LABEL", "GLOB"),
-                        required=True, help="a curve: its label and a glob of run folders")
+                        help="a curve: its label and a glob of run folders")
     parser.add_argument("--metric", default="rolling_reward", choices=METRICS)
-    parser.add_argument("--out", required=True, help="the PNG to write")
+    parser.add_argument("--out", help="the PNG to write")
     parser.add_argument("--smooth", type=int, default=20,
                         help="average each run over its last N episodes first")
     parser.add_argument("--until", type=int, default=None,
@@ -103,7 +139,17 @@ def main(argv=None):
     parser.add_argument("--window", type=int, default=5000,
                         help="the printed summary averages episodes ending in the last N steps")
     parser.add_argument("--title", default="")
+    parser.add_argument("--first-difference", nargs=2, metavar="RUN",
+                        help="instead of a figure: where these two runs' metrics.csv part")
     args = parser.parse_args(argv)
+    if args.first_difference:
+        try:
+            print(describe_first_difference(*args.first_difference))
+        except ValueError as error:
+            parser.error(str(error))
+        return
+    if not args.group or not args.out:
+        parser.error("a figure needs --group (one or more) and --out")
     if args.until is not None and args.until <= 0:
         parser.error(f"--until must be a positive step, got {args.until}")
     if args.window <= 0:

@@ -1,10 +1,12 @@
 """The silent-bug lab: `--bug NAME` and `--bug mystery` switch one of the original project's
 bugs on for a run, the run's config records it without naming a mystery one, --resume keeps
-it, and the trainer module is itself again afterwards."""
+it, and the trainer module is itself again afterwards; every eight mystery seeds hold each bug
+twice in an order that cannot be read off; the lab's first-difference view of two runs."""
 import csv
 import json
 import pathlib
 import re
+import sys
 
 import pytest
 
@@ -96,3 +98,34 @@ def test_each_named_bug_patches_and_restores_the_trainer(dqn, bug):
         assert len(changed) == 1, f"--bug {bug} must patch exactly one thing, patched {changed}"
     assert all(getattr(dqn, name) is f for name, f in originals.items())
     assert dqn.QNetwork.forward is forward
+
+
+def write_metrics(folder, rows):
+    """A run folder whose metrics.csv holds rows of (step, mean_q, loss, steps_per_second)."""
+    folder.mkdir()
+    lines = [",".join(plumbing.METRICS)] + [
+        f"{step},{i},0,0,{q},{loss},1,0,0,{speed}" for i, (step, q, loss, speed) in
+        enumerate(rows)]
+    (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+    return str(folder)
+
+
+def test_the_labs_first_difference_names_the_episode_and_its_columns(tmp_path):
+    """plot_runs --first-difference: runs of one seed agree up to the first change a bug makes;
+    the wall-clock column never counts."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import plot_runs
+
+    correct = write_metrics(tmp_path / "correct", [(90, "", "", 50), (100, 0.1, 0.2, 9),
+                                                   (130, 0.3, 0.1, 9)])
+    paper = write_metrics(tmp_path / "paper", [(90, "", "", 70), (100, 0.1, 0.4, 8),
+                                               (125, 0.2, 0.3, 9)])
+    shared, (a, b), columns = plot_runs.first_difference(plot_runs.metrics_rows(correct),
+                                                         plot_runs.metrics_rows(paper))
+    assert shared == 1 and columns == ["loss"] and (a["loss"], b["loss"]) == ("0.2", "0.4")
+    assert plot_runs.describe_first_difference(correct, paper) == (
+        f"{correct} and {paper} agree on their first 1 episodes (to step 90); the next differs "
+        f"in loss 0.2 / 0.4")
+    shorter = write_metrics(tmp_path / "shorter", [(90, "", "", 1), (100, 0.1, 0.2, 2)])
+    assert plot_runs.describe_first_difference(correct, shorter) == (
+        f"{correct} and {shorter} agree on all of their 2 common episodes (to step 100)")
