@@ -15,7 +15,8 @@ also prints, for each group, each run's mean of the metric over the episodes tha
 last --window steps before the end. Needs the `plots` extra (matplotlib).
 
     python experiments/plot_runs.py --metric loss --until 6000 --smooth 1 --window 1000 \
-        --out first_loss.png --group correct 'runs/lab_correct_s*' --group mystery 'runs/lab_mystery_s*'
+        --out first_loss.png --group correct 'runs/lab_correct_s*' \
+        --group mystery 'runs/lab_mystery_s*'
     python experiments/plot_runs.py --first-difference runs/lab_correct_s1 runs/lab_mystery_s1
 
 The first shows the first updates alone (learning from step 5,000; one point per episode). The

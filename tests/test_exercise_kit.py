@@ -104,8 +104,8 @@ def edited(function, *changes):
     return body
 
 
-FINITE_CHECK = ('    if not torch.isfinite(loss):  # stop before a nan or inf reaches the weights\n'
-                '        raise FloatingPointError(f"the loss is {loss.item()}")\n')
+FINITE_CHECK = ("    if not torch.isfinite(loss):  # stop before a nan or inf reaches the weights"
+                '\n        raise FloatingPointError(f"the loss is {loss.item()}")\n')
 STEP = "    optimizer.step()\n"
 COPY = "    target_net.load_state_dict(q_net.state_dict())\n"
 ENDS = "ends = (terminated > 0) | last"
