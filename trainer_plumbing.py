@@ -405,10 +405,14 @@ SILENT_BUGS = {"double-dqn-on-s": double_dqn_on_s, "paper-loss": paper_loss_as_h
 
 
 def mystery_bug(mystery_seed):
-    """The bug --bug mystery switches on for this seed (a hash, so neighbours differ)."""
+    """The bug --bug mystery switches on for this seed. Each block of eight seeds (0-7, 8-15,
+    ...) holds each of the four bugs twice, shuffled by a hash of the block and the place in
+    it: a class given seeds 0-7 meets every bug, and cannot read them off from the order."""
     names = sorted(SILENT_BUGS)
-    digest = hashlib.sha256(f"dqn-racer mystery {mystery_seed}".encode()).digest()
-    return names[digest[0] % len(names)]
+    block, place = divmod(mystery_seed, 2 * len(names))
+    shuffled = sorted(range(2 * len(names)), key=lambda i: hashlib.sha256(
+        f"dqn-racer mystery {block} {i}".encode()).digest())
+    return names[shuffled.index(place) % len(names)]
 
 
 class silent_bug:
@@ -1132,7 +1136,11 @@ class RunFolder:
         self.lock.close()
 
     def report(self, finite):
+        """The run's closing line: what happened, and the command to go on with, in the form
+        the run was started (python dqn_racer.py, dqn-racer or python exercises/my_copy.py)."""
         summary = self.summary
+        trainer = getattr(sys.modules.get(type(self.state).__module__), "__file__", None)
+        command = started_command(sys.argv[0], trainer or "dqn_racer.py", os.getcwd())
         if self.diverged:
             kept = ("saved the last good state" if finite else
                     "the weights are not finite, so the last checkpoint is kept")
@@ -1140,13 +1148,26 @@ class RunFolder:
                   f"{self.dir} (try a lower --learning-rate or --max-grad-norm)", file=sys.stderr)
         elif self.stop_signal:
             print(f"interrupted by {self.stop_signal}: saved the run at step {summary['step']}; "
-                  f"continue with python dqn_racer.py --resume {self.dir}")
+                  f"continue with {command} --resume {self.dir}")
         else:
             rss = summary["peak_rss_mb"]
             memory = "" if rss is None else f", peak memory {rss:.0f} MiB"
             print(f"trained {summary['step']} steps in {summary['wall_seconds'] / 60:.1f} min"
-                  f"{memory}; drive it: python dqn_racer.py --eval "
-                  f"{os.path.join(self.dir, 'best.pt')}")
+                  f"{memory}; drive it: {command} --eval {os.path.join(self.dir, 'best.pt')}")
+
+
+def started_command(argv0, trainer_file, cwd):
+    """The command that started this run, to be typed again: `dqn-racer` for the console
+    command, else `python` and the trainer's file (dqn_racer.py, a student's copy), relative to
+    cwd where it lies inside it. argv0 is sys.argv[0]; under pytest it names pytest, not the
+    trainer, hence the trainer's own file."""
+    if os.path.splitext(os.path.basename(argv0))[0] == "dqn-racer":
+        return "dqn-racer"
+    try:
+        relative = os.path.relpath(trainer_file, cwd)
+    except ValueError:  # Windows: another drive
+        relative = os.pardir
+    return f"python {trainer_file if relative.startswith(os.pardir) else relative}"
 
 
 def exit_code(summary):
