@@ -24,6 +24,8 @@ Modules:
     sim.env      RacerEnv, the Gymnasium environment
     sim.window   the pygame window of render_mode="human" (pygame only when it opens)
     sim.play     `python -m sim.play`: drive it yourself with the arrow keys
+    sim.recording  the episodes file of sim.play --record and baselines.py --record
+                 (demonstrations for the trainer, lap times for compare_human.py)
 Each module lists its deliberate deviations from JavaScript Racer in its docstring.
 """
 import gymnasium
