@@ -368,7 +368,7 @@ def first_line(error):
 
 def double_dqn_on_s(trainer):
     """original_game.md B7: the Double DQN target takes the online argmax on s instead of s'.
-    `learn` takes the trainer's own --double-bug path (buggy_double_dqn_target)."""
+    `learn` takes the trainer's own --double-bug path (the online Q on s chooses a*)."""
     learn = trainer.learn
 
     def learn_with_target_on_s(q_net, target_net, optimizer, batch, args, device):
@@ -1227,6 +1227,16 @@ def annotate(frame, qs, action, action_names):
         draw.text((8, top + 12 * i), f"{mark} {name}{value}",
                   fill=(255, 255, 0) if i == action else (255, 255, 255))
     return image
+
+
+def evaluation_start(eval_starts, seed):
+    """Reset options of an evaluation episode: the paper's test starts at the line; a diverse
+    start is anywhere on the lap, up to 0.5 off centre, at up to 60% of top speed."""
+    if eval_starts == "line":
+        return {}
+    rng = np.random.default_rng([seed, 1])  # its own draws: the env's seed stays the paper's
+    return {"start_position": float(rng.random()), "start_x": float(rng.uniform(-0.5, 0.5)),
+            "start_speed": float(rng.uniform(0.0, 0.6))}
 
 
 def episode_result(episode, info, terminated, speeds, lap_times):

@@ -75,31 +75,26 @@ class Args:
     train_start: str = arg("random", "training episodes start at a random segment, the line, or "
                            "mixed (every other at the line)", ["random", "line", "mixed"])
     x_bound: float = arg(1.0, "an episode ends when |x| exceeds this (road edges: +-1)", above=0)
-    max_episode_steps: int = arg(5_000, "truncate episodes after this many steps (0: never); "
-                                 "truncation bootstraps, see (3)", minimum=0)
+    max_episode_steps: int = arg(5_000, "truncate episodes here (0: never); it bootstraps, (3)",
+                                 minimum=0)
     # Q-learning, eqs. (1)-(6)
     gamma: float = arg(0.99, "discount factor gamma of eq. (1)", minimum=0, maximum=1)
-    n_step: int = arg(1, "multi-step returns: n rewards, then the bootstrap, eq. (10) (1: eqs. "
-                      "(3)/(4))", minimum=1, maximum=100)
+    n_step: int = arg(1, "n rewards before the bootstrap, eq. (10) (1: (3), (4))", minimum=1,
+                      maximum=100)
     augment: str = arg("none", "shift: random shifts of up to 4 pixels of s and s' in the update "
                        "(DrQ), never when acting", ["none", "shift"])
     dueling: bool = arg(False, "dueling head: Q = V + A - mean A, eq. (11) (Wang et al. 2016)")
     double: bool = arg(True, "Double DQN targets, eq. (4) (off: the DQN target, eq. (3))")
-    double_bug: bool = arg(False, "the original project's Double DQN bug: the online argmax on "
-                           "s, not s' (original_game.md B7)")
-    loss: str = arg("huber", "huber (delta 1) or paper: min(|x|, x^2) of eq. (5)",
-                    ["huber", "paper"])
+    double_bug: bool = arg(False, "the original's Double DQN bug: a* chosen on s, not s' (B7)")
+    loss: str = arg("huber", "huber (delta 1) or paper: min(|x|, x^2) of (5)", ["huber", "paper"])
     prioritized: bool = arg(False, "rank-based prioritized replay, priorities |TD error| (6)")
-    per_alpha: float = arg(0.7, "prioritized replay: priority exponent alpha", minimum=0,
-                           maximum=1)
-    per_beta0: float = arg(0.5, "prioritized replay: importance exponent beta, annealed to 1",
-                           minimum=0, maximum=1)
+    per_alpha: float = arg(0.7, "prioritized replay: the priority exponent", minimum=0, maximum=1)
+    per_beta0: float = arg(0.5, "prioritized replay: beta, annealed to 1", minimum=0, maximum=1)
     per_sort_every: int = arg(100_000, "prioritized replay: re-sort the heap this often", above=0)
     # the training loop
     replay_size: int = arg(100_000, "replay capacity in transitions (a frame each)", above=0)
     batch_size: int = arg(32, "minibatch size", above=0)
-    learning_starts: int = arg(5_000, "uniformly random steps that fill the replay first",
-                               minimum=0)
+    learning_starts: int = arg(5_000, "uniformly random steps that fill the replay", minimum=0)
     train_frequency: int = arg(4, "one gradient update every this many agent steps", above=0)
     target_period: int = arg(250, "copy the online net to the target net every C updates", above=0)
     target_tau: float = arg(0.0, "Polyak target: Q^ <- tau Q + (1-tau) Q^ every update instead "
@@ -119,22 +114,18 @@ class Args:
     # learning from demonstrations (DQfD, Hester et al. 2018), eq. (12)
     demos: str = arg("", "demonstrations: episodes files of sim.play or baselines.py --record, "
                      "separated by commas; kept in the replay for the whole run")
-    demo_pretrain_steps: int = arg(0, "updates on the demonstrations alone before the agent "
-                                   "acts", minimum=0)
+    demo_pretrain_steps: int = arg(0, "updates on the demonstrations before acting", minimum=0)
     demo_ratio: float = arg(0.25, "share of each minibatch drawn from the demonstrations",
                             minimum=0, maximum=1)
     demo_margin: float = arg(0.8, "margin l of the large-margin loss (12)", minimum=0)
-    demo_weight: float = arg(1.0, "weight of the large-margin loss (12) beside the TD loss",
-                             minimum=0)
+    demo_weight: float = arg(1.0, "weight of the large-margin loss (12) beside TD's", minimum=0)
     # evaluation
     eval: str = arg("", "evaluate this checkpoint instead of training")
     episodes: int = arg(10, "evaluation episodes", above=0)
     eval_starts: str = arg("line", "evaluation starts at the line (the paper's test) or diverse: "
                            "anywhere on the lap, off centre, at speed", ["line", "diverse"])
-    eval_laps: int = arg(2, "an evaluation episode ends at a crash or after this many laps",
-                         above=0)
-    random_start_steps: int = arg(10, "random actions before the agent drives (the paper's "
-                                  "test)", minimum=0)
+    eval_laps: int = arg(2, "an evaluation episode ends at a crash or after these laps", above=0)
+    random_start_steps: int = arg(10, "random actions before the agent drives (paper)", minimum=0)
     json: str = arg("", "evaluation: write the summary to this JSON file")
     gif: str = arg("", "evaluation: write the first episode with its Q-values as this GIF")
     gif_steps: int = arg(500, "evaluation: at most this many frames in the GIF", above=0)
@@ -175,8 +166,7 @@ class QNetwork(nn.Module):
 
 def dueling_q_values(value, advantages):
     """Eq. (11), the dueling head (Wang et al. 2016): Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a').
-    Subtracting the mean makes V and A identifiable: a constant added to every advantage
-    cancels, so the level of Q is V's alone."""
+    With the mean subtracted, a constant added to every advantage cancels: V sets the level."""
     return value + advantages - advantages.mean(dim=1, keepdim=True)
 
 
@@ -213,6 +203,9 @@ def random_shift(states, pad, rng):
     rows = (top[:, None] + np.arange(height))[:, :, None]   # (B, H, 1)
     columns = (left[:, None] + np.arange(width))[:, None, :]  # (B, 1, W)
     return padded[np.arange(batch)[:, None, None], rows, columns]
+
+
+TOO_FEW_TRANSITIONS = "the replay holds almost no complete transitions; raise --learning-starts"
 
 
 class UniformReplay:
@@ -302,16 +295,14 @@ class UniformReplay:
             if not bad.any():
                 return self._batch(k % self.capacity, np.ones(batch_size, dtype=np.float32))
             k[bad] = self.rng.integers(oldest, self.num_added, size=int(bad.sum()))
-        raise RuntimeError("the replay holds almost no complete transitions; raise "
-                           "--learning-starts")
+        raise RuntimeError(TOO_FEW_TRANSITIONS)
 
     def update_priorities(self, ids, priorities):
         """Uniform replay has no priorities."""
 
 
 class FrameStack:
-    """The agent's current state: the last `history` frames, the first frame repeated at a reset
-    (the same rule the replay uses to rebuild states)."""
+    """The agent's state: the last `history` frames, the first repeated at a reset (as replay)."""
 
     def __init__(self, history):
         self.frames = collections.deque(maxlen=history)
@@ -347,14 +338,6 @@ def double_dqn_target(rewards, terminated, gamma, next_q_online, next_q_target):
     raise NotImplementedError('Exercise 3 (eq. 4), the Double DQN target: one net chooses the '
                               'next action, the other values it (which is which?). Our solution '
                               'uses 3 lines (gather helps).')
-
-
-def buggy_double_dqn_target(rewards, terminated, gamma, q_online_s, next_q_target):
-    """The original project's "double DQN" (original_game.md B7, B16.1), for the bug lab: like
-    eq. (4) but the online argmax is taken on the CURRENT state s (q_online_s), not on s'."""
-    wrong_action = q_online_s.argmax(dim=1, keepdim=True)
-    next_value = next_q_target.gather(1, wrong_action).squeeze(1)
-    return rewards + gamma * (1.0 - terminated) * next_value
 
 
 def n_step_returns(rewards, terminated, last, gamma):
@@ -478,8 +461,7 @@ class PrioritizedReplay(UniformReplay):
                 weights = importance_weights(drawn.ranks, self.heap.alpha, beta)
                 return self._batch(drawn.ids, weights)
             self.heap.update_priorities(drawn.ids[bad], np.zeros(int(bad.sum())))
-        raise RuntimeError("the replay holds almost no complete transitions; raise "
-                           "--learning-starts")
+        raise RuntimeError(TOO_FEW_TRANSITIONS)
 
     def update_priorities(self, ids, priorities):
         self.heap.update_priorities(ids, priorities)
@@ -522,8 +504,7 @@ def polyak_update(target_net, q_net, tau):
 
 def make_optimizer(args, params):
     """Adam (the default), RMSProp as in the paper, or Adagrad. torch's RMSprop divides by
-    sqrt(mean square) + eps, the paper's TensorFlow by sqrt(mean square + 0.01) >= 0.1: eps 0.1
-    keeps torch's >= 0.1 too, within sqrt(2) of TensorFlow's."""
+    sqrt(mean square) + eps, TensorFlow's by sqrt(mean square + 0.01) >= 0.1: eps 0.1 is close."""
     if args.optimizer == "rmsprop":
         return torch.optim.RMSprop(params, lr=args.learning_rate, alpha=args.rms_alpha,
                                    momentum=args.rms_momentum, eps=args.rms_eps)
@@ -538,12 +519,11 @@ def make_env(args, render_mode=None, max_laps=None):
 
     # without the id's registered time limit: the env's own max_steps truncates (0: never)
     spec = dataclasses.replace(gym.spec("Racer-v0"), max_episode_steps=None)
-    return gym.make(spec, track=args.track, track_seed=args.track_seed,
-                    traffic=args.traffic, sprites=args.sprites, obs_mode=args.obs_mode,
-                    obs_width=args.obs_size, obs_height=args.obs_size, action_set=args.action_set,
-                    reward=args.reward, x_bound=args.x_bound,
-                    max_steps=args.max_episode_steps or None, max_laps=max_laps,
-                    render_mode=render_mode)
+    return gym.make(spec, track=args.track, track_seed=args.track_seed, traffic=args.traffic,
+                    sprites=args.sprites, obs_mode=args.obs_mode, obs_width=args.obs_size,
+                    obs_height=args.obs_size, action_set=args.action_set, reward=args.reward,
+                    x_bound=args.x_bound, max_steps=args.max_episode_steps or None,
+                    max_laps=max_laps, render_mode=render_mode)
 
 
 def training_start_position(train_start, episode):
@@ -560,9 +540,8 @@ def demonstration_replay(episodes, frame_shape, args, options):
                            args.history, args.seed + 1, **options)
     for episode in episodes:
         replay.add(episode.frames[0], 0, 0.0, False, episode_start=True)
-        for transition in zip(episode.frames[1:], episode.actions, episode.rewards,
-                              episode.terminated):
-            replay.add(*transition, episode_start=False)
+        for step in zip(episode.frames[1:], episode.actions, episode.rewards, episode.terminated):
+            replay.add(*step, episode_start=False)
     return replay
 
 
@@ -712,16 +691,6 @@ def greedy_evaluation(q_net, args, device, gif="", gif_steps=None):
             for starts in (("diverse",) if gif else ("line", "diverse"))}
 
 
-def evaluation_start(eval_starts, seed):
-    """Reset options of an evaluation episode: the paper's test starts at the line; a diverse
-    start is anywhere on the lap, up to 0.5 off centre, at up to 60% of top speed."""
-    if eval_starts == "line":
-        return {}
-    rng = np.random.default_rng([seed, 1])  # its own draws: the env's seed stays the paper's
-    return {"start_position": float(rng.random()), "start_x": float(rng.uniform(-0.5, 0.5)),
-            "start_speed": float(rng.uniform(0.0, 0.6))}
-
-
 def drive_episodes(args, policy, label, quiet=False):
     """Drive args.episodes episodes from args.eval_starts after random_start_steps random actions
     to a crash or args.eval_laps laps; print (unless quiet) and return the results. policy(state,
@@ -732,7 +701,7 @@ def drive_episodes(args, policy, label, quiet=False):
     for episode in range(args.episodes):
         obs, info = env.reset(seed=args.seed + episode, options={
             "random_start_steps": args.random_start_steps,
-            **evaluation_start(args.eval_starts, args.seed + episode)})
+            **plumbing.evaluation_start(args.eval_starts, args.seed + episode)})
         stack.reset(obs)
         speeds, lap_times, terminated, truncated = [], [], False, False
         while not (terminated or truncated):
@@ -765,8 +734,8 @@ def evaluate(args, weights):
 
 
 def main(argv=None):
-    """Parse and check the command line (bad input: one line and exit code 2), then train or
-    evaluate; returns the run's or the evaluation's summary."""
+    """Parse and check the command line (bad input: one line, exit code 2), then train or evaluate;
+    returns the run's or the evaluation's summary."""
     args, weights = plumbing.parse_settings(Args, make_network, argv)
     with plumbing.OneLineErrors(), plumbing.silent_bug(sys.modules[__name__], args):
         return evaluate(args, weights) if args.eval else train(args)

@@ -13,6 +13,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiment
 import baselines  # noqa: E402
 import dqn_racer  # noqa: E402
 import sim  # noqa: E402
+import trainer_plumbing as plumbing  # noqa: E402
 from sim import recording  # noqa: E402
 from sim.track import MAX_SPEED, PLAYER_Z, SEGMENT_LENGTH  # noqa: E402
 
@@ -204,7 +205,7 @@ def test_record_drives_diverse_starts_in_traffic_with_the_drivers_actions(tmp_pa
     assert (settings["traffic"], settings["sprites"], settings["max_steps"]) == (200, True, 8)
     for number, episode in enumerate(episodes):
         assert episode.reset["options"] == {"random_start_steps": 10,
-                                            **dqn_racer.evaluation_start("diverse", 500 + number)}
+                                            **plumbing.evaluation_start("diverse", 500 + number)}
         # the same start driven again: before each step scripted9 chooses the recorded action
         env = sim.RacerEnv(**settings)
         env.reset(seed=episode.reset["seed"], options=episode.reset["options"])

@@ -44,19 +44,18 @@ def test_double_dqn_target_ties_pick_lowest_action(dqn):
         "with a tie in the online Q(s') the first (lowest-index) action is selected")
 
 
-def test_buggy_double_dqn_target_differs_on_designed_example(dqn):
+def test_the_original_double_dqn_bug_differs_on_designed_example(dqn):
+    """The original's bug (original_game.md B7) is eq. (4) given the online Q on s, not s'."""
     rewards, terminated = t([0.0]), t([0.0])
     q_online_s = t([[9.0, 0.0]])        # on s the online net prefers action 0 ...
     next_q_online = t([[0.0, 9.0]])     # ... on s' it prefers action 1
     next_q_target = t([[1.0, 5.0]])
     correct = dqn.double_dqn_target(rewards, terminated, GAMMA, next_q_online, next_q_target)
-    buggy = dqn.buggy_double_dqn_target(rewards, terminated, GAMMA, q_online_s, next_q_target)
+    buggy = dqn.double_dqn_target(rewards, terminated, GAMMA, q_online_s, next_q_target)
     assert correct.item() == pytest.approx(0.9 * 5.0), (
         "double_dqn_target: the online net picks action 1 on s', the target net values it 5.0")
     assert buggy.item() == pytest.approx(0.9 * 1.0), (
-        "buggy_double_dqn_target reproduces the original bug: argmax of the online Q on s, "
-        "evaluated by the target net on s'")
-    assert buggy.item() != correct.item(), "the original bug must give a different target here"
+        "the original bug: argmax of the online Q on s, evaluated by the target net on s'")
 
 
 def test_td_errors_sign(dqn):

@@ -158,11 +158,11 @@ def test_best_pt_holds_the_weights_that_drove_furthest(dqn, smoke_run):
 def test_diverse_starts_differ_and_repeat(dqn):
     """The diverse evaluation starts at other places, offsets and speeds in each episode, the
     same ones for the same seed; the paper's test starts every episode at the line."""
-    starts = [dqn.evaluation_start("diverse", seed) for seed in range(100, 110)]
-    assert starts == [dqn.evaluation_start("diverse", seed) for seed in range(100, 110)]
+    starts = [plumbing.evaluation_start("diverse", seed) for seed in range(100, 110)]
+    assert starts == [plumbing.evaluation_start("diverse", seed) for seed in range(100, 110)]
     assert len({s["start_position"] for s in starts}) == 10
     assert all(abs(s["start_x"]) <= 0.5 and 0 <= s["start_speed"] <= 0.6 for s in starts)
-    assert dqn.evaluation_start("line", 100) == {}
+    assert plumbing.evaluation_start("line", 100) == {}
     args = dqn.Args(track="easy", obs_size=36, episodes=3, eval_laps=1, eval_starts="diverse")
     summary = dqn.drive_episodes(args, lambda state, env: (2, None), "straight", quiet=True)
     assert len({e["distance"] for e in summary["episodes"]}) == 3

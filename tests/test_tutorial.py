@@ -222,8 +222,8 @@ def test_worked_examples(dqn):
     assert y.tolist() == pytest.approx([2.48, 0.5]), "section 2: y = 2.48, or 0.5 when terminated"
     y = dqn.double_dqn_target(t([0.0]), t([0.0]), 0.99, t([[1.0, 3.0, 2.0]]), t([[2.0, 0.5, 4.0]]))
     assert y.item() == pytest.approx(0.99 * 0.5), "section 6: online picks 1, target says 0.5"
-    y = dqn.buggy_double_dqn_target(t([0.0]), t([0.0]), 0.99, t([[5.0, 0.0, 0.0]]),
-                                    t([[2.0, 0.5, 4.0]]))
+    y = dqn.double_dqn_target(t([0.0]), t([0.0]), 0.99, t([[5.0, 0.0, 0.0]]),  # Q(s), the bug
+                              t([[2.0, 0.5, 4.0]]))
     assert y.item() == pytest.approx(0.99 * 2.0), "section 6: the bug picks 0 and uses 2.0"
     heap = RankBasedHeap(8, alpha=0.7, batch_size=4, seed=0)
     for i in range(8):
