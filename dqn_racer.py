@@ -624,8 +624,7 @@ def sample_minibatch(state, args, beta, demo_batch):
 
 
 def update(state, args, device, batch):
-    """One learning step on a minibatch, its new priorities, and the target net Q^: a copy of
-    the online net every C updates, or an average."""
+    """learn, then new priorities and the target net Q^ (copied every C updates, or averaged)."""
     stats = learn(state.q_net, state.target_net, state.optimizer, batch, args, device)
     agent = slice(None) if batch.demonstration is None else ~batch.demonstration
     state.replay.update_priorities(batch.ids[agent], np.abs(stats.td_errors[agent]))
@@ -746,8 +745,7 @@ def evaluate(args, weights):
 
 
 def main(argv=None):
-    """Parse and check the command line (bad input: one line, exit code 2), then train or evaluate;
-    returns the run's or the evaluation's summary."""
+    """Check the command line (bad input: one line, exit 2); train or evaluate, its summary."""
     args, weights = plumbing.parse_settings(Args, make_network, argv)
     with plumbing.OneLineErrors(), plumbing.silent_bug(sys.modules[__name__], args):
         return evaluate(args, weights) if args.eval else train(args)
