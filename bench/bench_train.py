@@ -20,10 +20,16 @@ prints the ratio ours / SB3.
     python bench/bench_train.py --steps 4000 --repeats 3
     python bench/bench_train.py --peer sb3 --repeats 3   # needs pip install 'dqn-racer[sb3]'
     python bench/bench_train.py --peer sb3 --no-double   # the same target as SB3's DQN
+    python bench/bench_train.py --compare "--n-step 3 --augment shift --dueling" --repeats 4
+
+--compare times one update (drawing the minibatch, with n-step returns and shifts, and learn)
+with the given trainer flags against one with the defaults, in the same process, alternating.
 """
 import argparse
+import dataclasses
 import importlib.util
 import pathlib
+import shlex
 import sys
 import tempfile
 import time
@@ -88,6 +94,44 @@ def loop_steps_per_second(args):
             inside[0] / learning_seconds)
 
 
+def update_cost(args):
+    """Seconds per update in dqn_racer.train() after learning starts: drawing the minibatch
+    (with the replay's n-step returns and shifts) and the learning step, per update."""
+    spent, updates = [0.0], [0]
+    sample, update = dqn_racer.sample_minibatch, dqn_racer.update
+
+    def timed(function, counts):
+        def wrapper(*a, **kw):
+            start = time.perf_counter()
+            result = function(*a, **kw)
+            spent[0] += time.perf_counter() - start
+            updates[0] += counts
+            return result
+        return wrapper
+
+    dqn_racer.sample_minibatch, dqn_racer.update = timed(sample, 0), timed(update, 1)
+    try:
+        with tempfile.TemporaryDirectory() as runs_dir:
+            dqn_racer.train(dataclasses.replace(args, runs_dir=runs_dir))
+    finally:
+        dqn_racer.sample_minibatch, dqn_racer.update = sample, update
+    return spent[0] / updates[0]
+
+
+def compare_updates(args, flags, repeats):
+    """The cost of an update with the trainer flags `flags` against the defaults', alternating
+    the two in one process (the one first in one repeat goes second in the next)."""
+    given = vars(plumbing.build_parser(dqn_racer.Args).parse_args(shlex.split(flags)))
+    other = dataclasses.replace(args, **given)
+    plumbing.validate(other)
+    for repeat in range(repeats):
+        order = (args, other) if repeat % 2 == 0 else (other, args)
+        costs = {id(run): update_cost(run) for run in order}
+        base, new = costs[id(args)], costs[id(other)]
+        print(f"run {repeat}: an update costs {1000 * base:.1f} ms with the defaults, "
+              f"{1000 * new:.1f} ms with {flags}: ratio {new / base:.3f}", flush=True)
+
+
 def sb3_dqn(args):
     """SB3's DQN on our trainer's env (our training's random starts too) with our settings where
     SB3 has them. What differs: SB3's DQN has no Double DQN (its target is max_a Q^(s', a), one
@@ -142,10 +186,19 @@ def main():
                         "(3) instead of Double DQN (4): the algorithm SB3's DQN runs")
     parser.add_argument("--peer", choices=["sb3"], help="time this library's DQN beside our "
                         "uniform-replay loop")
+    parser.add_argument("--compare", metavar="FLAGS", help="time an update with these trainer "
+                        "flags against one with the defaults, e.g. \"--n-step 3 --dueling\"")
     cli = parser.parse_args()
     if cli.peer == "sb3" and importlib.util.find_spec("stable_baselines3") is None:
         sys.exit("--peer sb3 needs Stable-Baselines3: pip install 'dqn-racer[sb3]' "
                  "(or 'stable-baselines3>=2.3')")
+    if cli.compare:
+        compare_updates(dqn_racer.Args(
+            run_name="bench_compare", total_steps=cli.learning_starts + cli.steps,
+            learning_starts=cli.learning_starts, replay_size=cli.learning_starts + cli.steps,
+            eps_decay_steps=1, checkpoint_every=10 ** 9, eval_every=10 ** 9, threads=cli.threads,
+            track=cli.track), cli.compare, cli.repeats)
+        return
     for prioritized in (False,) if cli.peer else (False, True):
         name = "prioritized" if prioritized else "uniform"
         # epsilon reaches its end at once, so nearly every step needs a forward pass, as in bare

@@ -193,16 +193,16 @@ class Batch(NamedTuple):
 
 
 def random_shift(states, pad, rng):
-    """DrQ's augmentation (Kostrikov, Yarats, Fergus 2020): each state of (B, H, W, C) moved by
-    its own random shift of up to `pad` pixels in x and y, the border pixels repeated into the
-    gap (pad the image by `pad` with its edge, crop a random H x W window). All frames of one
-    stacked state move together."""
+    """DrQ's augmentation (Kostrikov, Yarats, Fergus 2020): each state (B, H, W, C) moved by its
+    own random shift of up to `pad` pixels in x and y, its border repeated into the gap (pad by
+    `pad` with the edge, crop a random H x W window); the frames of a stacked state move as one."""
     batch, height, width, _ = states.shape
     padded = np.pad(states, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
     top, left = rng.integers(0, 2 * pad + 1, size=(2, batch))
-    rows = (top[:, None] + np.arange(height))[:, :, None]   # (B, H, 1)
-    columns = (left[:, None] + np.arange(width))[:, None, :]  # (B, 1, W)
-    return padded[np.arange(batch)[:, None, None], rows, columns]
+    shifted = np.empty_like(states)
+    for i in range(batch):  # slices: a tenth of the time of one fancy index over the batch
+        shifted[i] = padded[i, top[i]:top[i] + height, left[i]:left[i] + width]
+    return shifted
 
 
 TOO_FEW_TRANSITIONS = "the replay holds almost no complete transitions; raise --learning-starts"
