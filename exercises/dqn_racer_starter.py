@@ -492,7 +492,7 @@ def learn(q_net, target_net, optimizer, batch, args, device):
                               'times their mean large_margin_loss; a loss that is not finite '
                               'raises FloatingPointError before any step; then one optimizer '
                               'step (clip with args.max_grad_norm), the target net left as it '
-                              'is; return LearnStats. Our solution uses 30 lines.')
+                              'is; return LearnStats. Our solution uses 29 lines.')
 
 
 @torch.no_grad()

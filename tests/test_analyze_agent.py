@@ -90,7 +90,8 @@ def test_recording_policy_records_the_greedy_step_and_the_hidden_layer(dqn):
     np.testing.assert_allclose(qs, expected_qs, rtol=1e-5)
     assert action == int(expected_qs.argmax())
     assert len(recording.hidden) == 1 and recording.hidden[0].shape == (512,)
-    np.testing.assert_allclose(recording.hidden[0], hidden, rtol=1e-5)
+    # float32 sums in another order differ by ~1e-8: a small activation needs the atol
+    np.testing.assert_allclose(recording.hidden[0], hidden, rtol=1e-5, atol=1e-6)
     assert recording.actions == [action] and recording.states[0] is state
 
 

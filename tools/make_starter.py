@@ -41,7 +41,7 @@ HINTS = {
         "flags demonstrations, args.demo_weight times their mean large_margin_loss; a loss that "
         "is not finite raises FloatingPointError before any step; then one optimizer step (clip "
         "with args.max_grad_norm), the target net left as it is; return LearnStats. Our "
-        "solution uses 30 lines.",
+        "solution uses 29 lines.",
     11: "per sample, the discounted sum of the window's rewards up to the step where it stops "
         "(after n steps, at a crash, or at `last`), whether the step it stopped at crashed, and "
         "m, the rewards summed. Our solution uses 7 lines (argmax over booleans finds the first "
