@@ -98,9 +98,14 @@ def run_scores(folder, until=None, config=None):
         with open(os.path.join(folder, "config.json")) as f:
             config = json.load(f)
     until = until or config["total_steps"]
+    try:  # a run continued past `until` by a longer study: last.pt is no longer its weights there
+        with open(os.path.join(folder, "summary.json")) as f:
+            final_step = json.load(f)["step"]
+    except (OSError, ValueError, KeyError):
+        final_step = config["total_steps"]
 
     def laps(step):
-        label = "last" if step == config["total_steps"] else f"step_{step}"
+        label = "last" if step == final_step else f"step_{step}"
         return heldout_score(folder, label, os.path.join(folder, f"{label}.pt"), step)
 
     scores = {f"laps_{step // 1000}k": laps(step) for step in SCORED_STEPS if step <= until}

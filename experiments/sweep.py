@@ -252,9 +252,11 @@ def load_sweep(path, runs_dir):
 
 
 def differences(settings, saved):
-    """The settings (names) in which a run's config.json differs from a trial's."""
+    """The settings (names) in which a run's config.json differs from a trial's. A run with
+    fewer --total-steps is the same run stopped sooner: the trial continues it."""
     return [key for key in settings
-            if key in saved and key not in NOT_COMPARED and saved[key] != settings[key]]
+            if key in saved and key not in NOT_COMPARED and saved[key] != settings[key]
+            and not (key == "total_steps" and saved[key] < settings[key])]
 
 
 def distinct_trials(sweeps):
@@ -264,7 +266,9 @@ def distinct_trials(sweeps):
     for sweep in sweeps:
         for trial in sweep.trials:
             first = by_folder.setdefault(trial.folder, trial)
-            differ = differences(trial.settings, first.settings)
+            shorter, longer = sorted((first, trial), key=lambda t: t.settings["total_steps"])
+            by_folder[trial.folder] = longer  # the longer trial continues the shorter one
+            differ = differences(longer.settings, shorter.settings)
             if differ:
                 raise SweepError(f"two sweep files give {trial.folder} different settings "
                                  f"({', '.join(differ)})")
@@ -316,11 +320,13 @@ def resume_file(folder):
     return None
 
 
-def trainer_command(folder, flags, threads, device):
-    """Continue the run in `folder` if it saved a resume file, else start it with `flags`."""
+def trainer_command(folder, flags, threads, device, total_steps):
+    """Continue the run in `folder` to `total_steps` if it saved a resume file, else start it
+    with `flags`."""
     where = ["--threads", str(threads), "--device", device]
     if resume_file(folder):
-        return [sys.executable, TRAINER, "--resume", folder, *where]
+        return [sys.executable, TRAINER, "--resume", folder, "--total-steps", str(total_steps),
+                *where]
     return [sys.executable, TRAINER, *flags, *where]
 
 
@@ -373,7 +379,7 @@ def stop_requested(stop_flag):
         return False
 
 
-def run_attempt(folder, flags, threads, device, attempt, stop_flag):
+def run_attempt(folder, flags, threads, device, total_steps, attempt, stop_flag):
     """One attempt at a trial (a Ray task): start or resume the trainer, append its output to
     the run folder's sweep.log; return (exit code, the run's summary.json as a dict, the node's
     host name): the code is negative for the signal that ended it, None if the sweep stopped
@@ -383,7 +389,7 @@ def run_attempt(folder, flags, threads, device, attempt, stop_flag):
     os.makedirs(folder, exist_ok=True)
     if stop_requested(stop_flag):
         return None, read_summary(folder), socket.gethostname()
-    command = trainer_command(folder, flags, threads, device)
+    command = trainer_command(folder, flags, threads, device, total_steps)
     with open(os.path.join(folder, LOG), "a") as log:
         log.write(f"== attempt {attempt}, {socket.gethostname()}, {time.strftime('%F %T')}: "
                   f"{shlex.join(command)}\n")
@@ -474,23 +480,37 @@ class Progress:
 
 class Scheduler:
     """The trials' Ray tasks: one attempt each, the next one submitted when an attempt ends
-    unfinished, until each trial is done or failed."""
+    unfinished, until each trial is done or failed. No more trials run than the cluster has
+    CPUs for their threads: Ray itself would start more, as it lends a task's CPUs to others
+    while the task waits on ray.get (each attempt asks the stop flag once a second)."""
 
     def __init__(self, ray, retries, progress, say):
         self.ray, self.retries, self.progress, self.say = ray, retries, progress, say
         self.has_gpu = ray.cluster_resources().get("GPU", 0) > 0
+        self.cpus = ray.cluster_resources().get("CPU", 1)
         self.stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
         ray.get(self.stop_flag.is_set.remote())  # alive before any attempt asks it
         self.task = ray.remote(run_attempt)
         self.attempts, self.running, self.failed, self.submitted = {}, {}, {}, {}
+        self.waiting = []
 
     def submit(self, trial):
+        """Queue the trial's first attempt; it starts when there are CPUs for it."""
+        self.waiting.append(trial)
+        self.start_waiting()
+
+    def start_waiting(self):
+        while self.waiting and (not self.running or self.waiting[0].threads
+                                <= self.cpus - sum(t.threads for t in self.running.values())):
+            self.start(self.waiting.pop(0))
+
+    def start(self, trial):
         self.attempts[trial] = self.attempts.get(trial, 0) + 1
         gpus = trial.gpus if self.has_gpu else 0
         options = self.task.options(num_cpus=trial.threads, num_gpus=gpus, max_retries=0,
                                     name=trial.name)
         ref = options.remote(trial.folder, trial.flags, trial.threads, "cuda" if gpus else "cpu",
-                             self.attempts[trial], self.stop_flag)
+                             trial.settings["total_steps"], self.attempts[trial], self.stop_flag)
         self.running[ref] = trial
         self.submitted[trial] = time.monotonic()
         self.progress.watch(trial)
@@ -522,7 +542,8 @@ class Scheduler:
         else:
             self.say(f"{trial.name} attempt {attempts} ended ({ending}): {step} "
                      f"(attempt {attempts + 1} of {self.retries + 1})")
-            self.submit(trial)
+            self.waiting.insert(0, trial)  # a trial under way goes on before new ones start
+        self.start_waiting()
 
     def stop(self):
         """Every unfinished trial saves and ends: the running ones get SIGINT, the waiting ones
@@ -910,7 +931,8 @@ def main(argv=None):
             state = ("finished" if trial not in todo else
                      "resumes" if resume_file(trial.folder) else "starts")
             command = trainer_command(trial.folder, trial.flags, trial.threads,
-                                      "cuda" if trial.gpus else "cpu")
+                                      "cuda" if trial.gpus else "cpu",
+                                      trial.settings["total_steps"])
             print(f"{trial.name} {state}: {shlex.join(command)}")
         return 0
     failed = {}

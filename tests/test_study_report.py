@@ -56,6 +56,18 @@ def test_run_scores_reads_the_cache_and_scores_a_longer_run_at_a_step(tmp_path):
         "scored at step 100,000: that step's weights and the evaluations up to it")
 
 
+def test_a_screen_run_continued_by_a_longer_study_is_scored_at_the_screens_end(tmp_path):
+    """The screen (75,000 steps) reads a run that the confirmation took on to 150,000: its score
+    at 75,000 comes from step_75000's weights, not from last.pt, which now holds 150,000's."""
+    make_run(tmp_path / "a_s1", [0] * 6 + [8, 9, 3, 10, 10, 10, 10, 10, 10],
+             {"step_50000": 4, "step_75000": 30, "last": 40})
+    (tmp_path / "a_s1" / "summary.json").write_text(json.dumps({"step": 150_000}))
+    config = {"total_steps": 75_000, "eval_every": 10_000}  # the screen's trial settings
+    screen = study_report.run_scores(str(tmp_path / "a_s1"), 75_000, config)
+    assert screen["laps_last"] == 30 / 40 and screen["time_to_drive"] == 70_000
+    assert study_report.run_scores(str(tmp_path / "a_s1"))["laps_last"] == 1.0
+
+
 def test_iqm_and_its_bootstrap_interval():
     runs = [{"laps_last": v} for v in (0.1, 0.5, 0.6, 0.7, 1.0)]
     iqm, low, high = study_report.interval_estimates({"a": runs}, "laps_last")["a"]

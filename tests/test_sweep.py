@@ -244,6 +244,34 @@ def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_p
     assert "was run with --target-tau 0.0, the sweep asks 0.01" in capsys.readouterr().err
 
 
+def test_a_longer_study_continues_a_shorter_run_and_never_cuts_one_short(tmp_path, capsys):
+    """A 5-seed confirmation continues the screen's runs: a folder trained to 300 steps is the
+    trial of 600 (resumed with --total-steps 600); one trained to 900 is not, nor is a folder
+    that two sweep files give other settings besides the length."""
+    screen = write(tmp_path, "screen.toml", 'runs = "tiny"\n' + TINY)
+    longer = TINY.replace("--total-steps 300", "--total-steps 600")
+    confirm = write(tmp_path, "confirm.toml", 'runs = "tiny"\n' + longer)
+    trial = sweep.load_sweep(screen, str(tmp_path)).trials[0]
+    os.makedirs(trial.folder)
+    with open(os.path.join(trial.folder, "config.json"), "w") as f:
+        json.dump(trial.settings, f)
+    open(os.path.join(trial.folder, "resume.pt"), "wb").close()
+    both = sweep.distinct_trials([sweep.load_sweep(screen, str(tmp_path)),
+                                  sweep.load_sweep(confirm, str(tmp_path))])
+    assert [t.settings["total_steps"] for t in both] == [600] * 4
+    assert sweep.main([screen, confirm, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
+    assert f"--resume {trial.folder} --total-steps 600 " in capsys.readouterr().out
+    with open(os.path.join(trial.folder, "config.json"), "w") as f:
+        json.dump({**trial.settings, "total_steps": 900}, f)
+    assert sweep.main([confirm, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
+    assert "was run with --total-steps 900, the sweep asks 600" in capsys.readouterr().err
+    other = write(tmp_path, "other.toml", 'runs = "tiny"\n'
+                  + longer.replace('b = "--learning-rate 1e-3"', 'b = "--learning-rate 1e-2"'))
+    with pytest.raises(sweep.SweepError, match="different settings"):
+        sweep.distinct_trials([sweep.load_sweep(screen, str(tmp_path)),
+                               sweep.load_sweep(other, str(tmp_path))])
+
+
 def test_next_step_after_an_attempt():
     assert sweep.next_step(0, True, True, 1, 3) == "done"
     assert sweep.next_step(-9, True, True, 4, 3) == "done"  # killed after it wrote summary.json
@@ -270,11 +298,12 @@ def test_finished_needs_an_uninterrupted_summary_at_the_total(tmp_path):
 
 def test_trainer_command_resumes_from_either_resume_file(tmp_path):
     flags = ["--seed", "1"]
-    start = sweep.trainer_command(str(tmp_path), flags, 2, "cpu")
+    start = sweep.trainer_command(str(tmp_path), flags, 2, "cpu", 300)
     assert start[2:] == ["--seed", "1", "--threads", "2", "--device", "cpu"]
     (tmp_path / "resume.state").write_bytes(b"")
-    resume = sweep.trainer_command(str(tmp_path), flags, 2, "cuda")
-    assert resume[2:] == ["--resume", str(tmp_path), "--threads", "2", "--device", "cuda"]
+    resume = sweep.trainer_command(str(tmp_path), flags, 2, "cuda", 300)
+    assert resume[2:] == ["--resume", str(tmp_path), "--total-steps", "300",
+                          "--threads", "2", "--device", "cuda"]
     (tmp_path / "resume.pt").write_bytes(b"")
     assert sweep.resume_file(str(tmp_path)) == str(tmp_path / "resume.pt")
 
@@ -294,7 +323,7 @@ def test_an_attempt_of_a_stopped_sweep_starts_no_trainer(tmp_path, local_ray):
     assert not ray.get(flag.is_set.remote())  # started (on a busy machine that takes a while)
     assert not sweep.stop_requested(flag)
     ray.get(flag.stop.remote())
-    code, summary, _ = sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 1, flag)
+    code, summary, _ = sweep.run_attempt(str(tmp_path), ["--seed", "1"], 1, "cpu", 300, 1, flag)
     assert code is None and summary == {}
     assert not (tmp_path / "sweep.log").exists()  # no trainer was started
 
@@ -458,7 +487,7 @@ def test_a_trial_whose_folder_another_writer_holds_is_refused_at_once(tmp_path, 
     flag = ray.remote(sweep.StopFlag).remote()  # the second sweep's, never set
     with open(os.path.join(trial.folder, "lock"), "a") as held:
         fcntl.flock(held, fcntl.LOCK_EX)  # as the first sweep's trainer holds it
-        code, _, _ = sweep.run_attempt(trial.folder, trial.flags, 1, "cpu", 1, flag)
+        code, _, _ = sweep.run_attempt(trial.folder, trial.flags, 1, "cpu", 300, 1, flag)
     assert code == 2
     assert "in use" in sweep.last_words(trial.folder)
     assert sorted(os.listdir(trial.folder)) == ["lock", "sweep.log"]

@@ -145,3 +145,30 @@ def test_a_stopped_sweep_stops_its_trainers_on_a_node_without_the_runs_dir(
     text = log.read_text()
     assert "saved at SIGINT" in text and "== stopped by the sweep" in text, text
     assert "== exit 130" in text
+
+
+# A trainer that notes when it ran (in its run folder) and takes 3 seconds, asking nothing.
+TIMED_TRAINER = """\
+import json, os, sys, time
+flags = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+folder = os.path.join(flags["--runs-dir"], flags["--run-name"])
+start = time.time()
+time.sleep(3)
+with open(os.path.join(folder, "ran"), "w") as f:
+    json.dump([start, time.time()], f)
+with open(os.path.join(folder, "summary.json"), "w") as f:
+    json.dump({"step": int(flags["--total-steps"]), "interrupted": False}, f)
+"""
+
+
+def test_no_more_trials_run_at_once_than_the_cluster_has_cpus(tmp_path, local_ray, monkeypatch):
+    """Five one-thread trials on two CPUs: never three trainers at once. Ray alone would start
+    them all, lending each attempt's CPU to the next while it waits on the stop flag."""
+    monkeypatch.setattr(sweep, "TRAINER", str(tmp_path / "trainer.py"))
+    (tmp_path / "trainer.py").write_text(TIMED_TRAINER)
+    text = ONE_TRIAL.replace("seeds = [1]", "seeds = [1, 2, 3, 4, 5]")
+    trials = sweep.load_sweep(sweep_file(tmp_path, text), str(tmp_path / "runs")).trials
+    assert sweep.run_on_ray(trials, 5, None, 0, 60, say=lambda line: None) == {}
+    spans = [json.loads(pathlib.Path(trial.folder, "ran").read_text()) for trial in trials]
+    most = max(sum(start <= moment < end for start, end in spans) for moment, _ in spans)
+    assert most == 2, f"{most} trainers ran at once on 2 CPUs: {spans}"
