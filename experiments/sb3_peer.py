@@ -69,15 +69,19 @@ def evaluation_callback(args, folder):
     class Evaluate(BaseCallback):
         def _on_step(self):
             step = self.num_timesteps
-            if step % args.eval_every:
+            scored = step in (*study_report.SCORED_STEPS, args.total_steps)
+            if step % args.eval_every and not scored:  # 75,000 is no multiple of 10,000
                 return True
             self.model.save(os.path.join(folder, f"step_{step}.zip"))
             q_net = SB3QNetwork(self.model).eval()
-            totals = dqn_racer.greedy_evaluation(q_net, trainer_args, device)
-            line, diverse = totals["line"], totals["diverse"]
-            log.write([step, *(line[name] for name in plumbing.LINE_COLUMNS),
-                       *(diverse[name] for name in plumbing.DIVERSE_COLUMNS)])
-            if step in (*study_report.SCORED_STEPS, args.total_steps):
+            if step % args.eval_every == 0:
+                totals = dqn_racer.greedy_evaluation(q_net, trainer_args, device)
+                line, diverse = totals["line"], totals["diverse"]
+                log.write([step, *(line[name] for name in plumbing.LINE_COLUMNS),
+                           *(diverse[name] for name in plumbing.DIVERSE_COLUMNS)])
+                print(f"step {step}: {line['episodes_with_a_lap']}/10 laps from the line, "
+                      f"{diverse['episodes_with_a_lap']}/10 diverse", flush=True)
+            if scored:
                 heldout = dataclasses.replace(
                     trainer_args, eval_starts="diverse", episodes=study_report.HELDOUT_EPISODES,
                     seed=study_report.HELDOUT_SEED)
@@ -85,8 +89,6 @@ def evaluation_callback(args, folder):
                                                  "sb3", quiet=True)["total"]
                 label = "last" if step == args.total_steps else f"step_{step}"
                 study_report.write_heldout(folder, label, step, total)
-            print(f"step {step}: {line['episodes_with_a_lap']}/10 laps from the line, "
-                  f"{diverse['episodes_with_a_lap']}/10 diverse", flush=True)
             return True
 
     return Evaluate(), log

@@ -66,8 +66,11 @@ FIGURE_KEYS = {"out", "groups", "evaluations", "metric", "until", "smooth", "win
 SUMMARY_COLUMNS = ("mean_turns_completed", "laps", "crashes_per_lap")
 # Trainer settings the sweep sets itself, per trial.
 SET_BY_SWEEP = ("run_name", "runs_dir", "seed", "resume", "eval", "threads", "device")
-# Settings a run folder may differ in from its trial and still be that trial's run.
-NOT_COMPARED = ("runs_dir", "resume", "device", "threads", "checkpoint_every", "tensorboard")
+# Settings a run folder may differ in from its trial and still be that trial's run. The length
+# is where a run stops, not what it learns: a 150,000-step study continues a 75,000-step one's
+# runs, and a run trained longer has the shorter trial's first steps (scored at its end).
+NOT_COMPARED = ("runs_dir", "resume", "device", "threads", "checkpoint_every", "tensorboard",
+                "total_steps")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 RESUME_FILES = ("resume.pt", "resume.state")  # the trainer's newer name first
 LOG = "sweep.log"  # in each run folder: every attempt's command and the trainer's output
@@ -252,11 +255,9 @@ def load_sweep(path, runs_dir):
 
 
 def differences(settings, saved):
-    """The settings (names) in which a run's config.json differs from a trial's. A run with
-    fewer --total-steps is the same run stopped sooner: the trial continues it."""
+    """The settings (names) in which a run's config.json differs from a trial's."""
     return [key for key in settings
-            if key in saved and key not in NOT_COMPARED and saved[key] != settings[key]
-            and not (key == "total_steps" and saved[key] < settings[key])]
+            if key in saved and key not in NOT_COMPARED and saved[key] != settings[key]]
 
 
 def distinct_trials(sweeps):
@@ -303,13 +304,15 @@ def read_summary(folder):
 
 
 def finished(folder, total_steps):
-    """Whether the run in `folder` trained to the end: summary.json not interrupted, at
-    total_steps or more."""
+    """Whether the run in `folder` trained to the end: its summary.json at total_steps and not
+    interrupted, or past total_steps (a longer study's run)."""
     return trained_to_the_end(read_summary(folder), total_steps)
 
 
 def trained_to_the_end(summary, total_steps):
-    return summary.get("interrupted") is False and summary.get("step", 0) >= total_steps
+    """Whether the summary's run got through total_steps: it ended there or went past it."""
+    step = summary.get("step", 0)
+    return step > total_steps or (step == total_steps and summary.get("interrupted") is False)
 
 
 def resume_file(folder):

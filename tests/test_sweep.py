@@ -244,10 +244,12 @@ def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_p
     assert "was run with --target-tau 0.0, the sweep asks 0.01" in capsys.readouterr().err
 
 
-def test_a_longer_study_continues_a_shorter_run_and_never_cuts_one_short(tmp_path, capsys):
+def test_a_longer_study_continues_a_shorter_studys_runs_and_the_other_way_round(tmp_path,
+                                                                                capsys):
     """A 5-seed confirmation continues the screen's runs: a folder trained to 300 steps is the
-    trial of 600 (resumed with --total-steps 600); one trained to 900 is not, nor is a folder
-    that two sweep files give other settings besides the length."""
+    trial of 600 (resumed with --total-steps 600), and once trained to 600 it is still the
+    finished trial of 300. Two sweep files that give a folder other settings besides the length
+    are refused."""
     screen = write(tmp_path, "screen.toml", 'runs = "tiny"\n' + TINY)
     longer = TINY.replace("--total-steps 300", "--total-steps 600")
     confirm = write(tmp_path, "confirm.toml", 'runs = "tiny"\n' + longer)
@@ -259,12 +261,14 @@ def test_a_longer_study_continues_a_shorter_run_and_never_cuts_one_short(tmp_pat
     both = sweep.distinct_trials([sweep.load_sweep(screen, str(tmp_path)),
                                   sweep.load_sweep(confirm, str(tmp_path))])
     assert [t.settings["total_steps"] for t in both] == [600] * 4
-    assert sweep.main([screen, confirm, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
+    assert sweep.main([confirm, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
     assert f"--resume {trial.folder} --total-steps 600 " in capsys.readouterr().out
     with open(os.path.join(trial.folder, "config.json"), "w") as f:
-        json.dump({**trial.settings, "total_steps": 900}, f)
-    assert sweep.main([confirm, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
-    assert "was run with --total-steps 900, the sweep asks 600" in capsys.readouterr().err
+        json.dump({**trial.settings, "total_steps": 600}, f)
+    with open(os.path.join(trial.folder, "summary.json"), "w") as f:
+        json.dump({"step": 600, "interrupted": False}, f)
+    assert sweep.main([screen, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
+    assert "tiny/a_s1 finished" in capsys.readouterr().out
     other = write(tmp_path, "other.toml", 'runs = "tiny"\n'
                   + longer.replace('b = "--learning-rate 1e-3"', 'b = "--learning-rate 1e-2"'))
     with pytest.raises(sweep.SweepError, match="different settings"):
@@ -283,7 +287,7 @@ def test_next_step_after_an_attempt():
     assert sweep.next_step(1, False, True, 4, 3) == "failed"  # 1 + 3 attempts used
 
 
-def test_finished_needs_an_uninterrupted_summary_at_the_total(tmp_path):
+def test_finished_needs_an_uninterrupted_summary_at_the_total_or_one_past_it(tmp_path):
     def summary(**fields):
         (tmp_path / "summary.json").write_text(json.dumps(fields))
         return sweep.finished(str(tmp_path), 300)
@@ -292,6 +296,7 @@ def test_finished_needs_an_uninterrupted_summary_at_the_total(tmp_path):
     assert summary(step=300, interrupted=False)
     assert not summary(step=300, interrupted=True)
     assert not summary(step=299, interrupted=False)
+    assert summary(step=450, interrupted=True), "a longer study's run, stopped past 300"
     (tmp_path / "summary.json").write_text('{"step": 30')
     assert not sweep.finished(str(tmp_path), 300)
 
