@@ -21,9 +21,11 @@ prints the ratio ours / SB3.
     python bench/bench_train.py --peer sb3 --repeats 3   # needs pip install 'dqn-racer[sb3]'
     python bench/bench_train.py --peer sb3 --no-double   # the same target as SB3's DQN
     python bench/bench_train.py --compare "--n-step 3 --augment shift --dueling" --repeats 4
+    python bench/bench_train.py --base "--n-step 1" --compare "--n-step 3" --repeats 4
 
 --compare times one update (drawing the minibatch, with n-step returns and shifts, and learn)
-with the given trainer flags against one with the defaults, in the same process, alternating.
+with the given trainer flags against one with the defaults (or --base's flags), in the same
+process, alternating.
 """
 import argparse
 import dataclasses
@@ -118,18 +120,24 @@ def update_cost(args):
     return spent[0] / updates[0]
 
 
-def compare_updates(args, flags, repeats):
-    """The cost of an update with the trainer flags `flags` against the defaults', alternating
-    the two in one process (the one first in one repeat goes second in the next)."""
-    given = vars(plumbing.build_parser(dqn_racer.Args).parse_args(shlex.split(flags)))
-    other = dataclasses.replace(args, **given)
-    plumbing.validate(other)
+def compare_updates(args, flags, repeats, base_flags=""):
+    """The cost of an update with the trainer flags `flags` against one with `base_flags` (the
+    defaults if empty), alternating the two in one process (the one first in one repeat goes
+    second in the next)."""
+    def with_flags(text):
+        given = vars(plumbing.build_parser(dqn_racer.Args).parse_args(shlex.split(text)))
+        changed = dataclasses.replace(args, **given)
+        plumbing.validate(changed)
+        return changed
+
+    base_args, other = with_flags(base_flags), with_flags(flags)
     for repeat in range(repeats):
-        order = (args, other) if repeat % 2 == 0 else (other, args)
+        order = (base_args, other) if repeat % 2 == 0 else (other, base_args)
         costs = {id(run): update_cost(run) for run in order}
-        base, new = costs[id(args)], costs[id(other)]
-        print(f"run {repeat}: an update costs {1000 * base:.1f} ms with the defaults, "
-              f"{1000 * new:.1f} ms with {flags}: ratio {new / base:.3f}", flush=True)
+        base, new = costs[id(base_args)], costs[id(other)]
+        print(f"run {repeat}: an update costs {1000 * base:.1f} ms with "
+              f"{base_flags or 'the defaults'}, {1000 * new:.1f} ms with {flags}: "
+              f"ratio {new / base:.3f}", flush=True)
 
 
 def sb3_dqn(args):
@@ -188,6 +196,8 @@ def main():
                         "uniform-replay loop")
     parser.add_argument("--compare", metavar="FLAGS", help="time an update with these trainer "
                         "flags against one with the defaults, e.g. \"--n-step 3 --dueling\"")
+    parser.add_argument("--base", metavar="FLAGS", default="", help="with --compare: against "
+                        "these flags instead of the defaults, e.g. \"--n-step 1\"")
     cli = parser.parse_args()
     if cli.peer == "sb3" and importlib.util.find_spec("stable_baselines3") is None:
         sys.exit("--peer sb3 needs Stable-Baselines3: pip install 'dqn-racer[sb3]' "
@@ -197,7 +207,7 @@ def main():
             run_name="bench_compare", total_steps=cli.learning_starts + cli.steps,
             learning_starts=cli.learning_starts, replay_size=cli.learning_starts + cli.steps,
             eps_decay_steps=1, checkpoint_every=10 ** 9, eval_every=10 ** 9, threads=cli.threads,
-            track=cli.track), cli.compare, cli.repeats)
+            track=cli.track), cli.compare, cli.repeats, cli.base)
         return
     for prioritized in (False,) if cli.peer else (False, True):
         name = "prioritized" if prioritized else "uniform"

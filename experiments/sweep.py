@@ -652,9 +652,10 @@ def run_on_ray(trials, total, address, retries, progress_every, say=print, runs_
 
 
 def read_evaluations(trial):
-    """The rows of a trial's evaluations.csv (dicts by column name; [] before the first). Of a
-    finished run, only those it wrote: the bytes its summary.json counts (a row added to the
-    file afterwards is not the run's). SweepError for a file that is not the trainer's CSV."""
+    """The rows of a trial's evaluations.csv (dicts by column name; [] before the first) up to
+    its total steps (a longer study's run goes on). Of a finished run, only those it wrote: the
+    bytes its summary.json counts (a row added to the file afterwards is not the run's).
+    SweepError for a file that is not the trainer's CSV."""
     path = os.path.join(trial.folder, "evaluations.csv")
     try:
         with open(path, "rb") as f:
@@ -670,10 +671,11 @@ def read_evaluations(trial):
     except UnicodeDecodeError:
         raise SweepError(f"{path} is not UTF-8 text: it is damaged") from None
     for number, row in enumerate(rows, 2):
-        if None in row or None in row.values():  # more cells than the header has, or fewer
-            raise SweepError(f"{path} line {number} does not have the header's "
-                             f"{len(reader.fieldnames)} cells: the file is damaged")
-    return rows
+        if None in row or None in row.values() or not row.get("step", "").isdigit():
+            raise SweepError(f"{path} line {number} is no row of the header's "
+                             f"{len(reader.fieldnames)} cells with a whole step: the file is "
+                             f"damaged")
+    return [row for row in rows if int(row["step"]) <= trial.settings["total_steps"]]
 
 
 def write_table(sweep, path):

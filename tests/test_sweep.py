@@ -471,6 +471,20 @@ def test_a_row_added_after_a_trial_finished_is_not_reported(tmp_path, capsys):
     assert steps == ["200", "300"], "the row appended after the run ended must be left out"
 
 
+def test_a_run_a_longer_study_continued_is_reported_to_the_trials_own_end(tmp_path, capsys):
+    """TINY's trial a_s1 (300 steps) whose run a longer study took on to 500 steps: its rows
+    after step 300 belong to the other study."""
+    header = "step,mean_turns_completed,crashes"
+    spec = finished_trial_with_evaluations(
+        tmp_path, [header, "200,3.0,1", "300,5.0,0", "400,7.0,0", "500,9.0,0"], counted=5)
+    summary = pathlib.Path(tmp_path, "tiny", "a_s1", "summary.json")
+    summary.write_text(summary.read_text().replace('"step": 300', '"step": 500'))
+    out = tmp_path / "out"
+    assert sweep.main([spec, "--runs-dir", str(tmp_path), "--out", str(out), "--report"]) == 0
+    with open(out / "tiny_evaluations.csv", newline="") as f:
+        assert [row["step"] for row in csv.DictReader(f)] == ["200", "300"]
+
+
 def test_a_short_row_in_a_trials_evaluations_is_one_line_and_exit_2(tmp_path, capsys):
     header = "step,mean_turns_completed,crashes"
     spec = finished_trial_with_evaluations(tmp_path, [header, "200,3.0,1", "300"], counted=3)
