@@ -97,12 +97,12 @@ def run_scores(folder, until=None, config=None):
     if config is None:
         with open(os.path.join(folder, "config.json")) as f:
             config = json.load(f)
-    until = until or config["total_steps"]
     try:  # a run continued past `until` by a longer study: last.pt is no longer its weights there
         with open(os.path.join(folder, "summary.json")) as f:
             final_step = json.load(f)["step"]
     except (OSError, ValueError, KeyError):
         final_step = config["total_steps"]
+    until = until or final_step
 
     def laps(step):
         label = "last" if step == final_step else f"step_{step}"

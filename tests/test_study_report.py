@@ -65,7 +65,9 @@ def test_a_screen_run_continued_by_a_longer_study_is_scored_at_the_screens_end(t
     config = {"total_steps": 75_000, "eval_every": 10_000}  # the screen's trial settings
     screen = study_report.run_scores(str(tmp_path / "a_s1"), 75_000, config)
     assert screen["laps_last"] == 30 / 40 and screen["time_to_drive"] == 70_000
-    assert study_report.run_scores(str(tmp_path / "a_s1"))["laps_last"] == 1.0
+    (tmp_path / "a_s1" / "config.json").write_text(json.dumps(config))  # as --resume leaves it
+    assert study_report.run_scores(str(tmp_path / "a_s1"))["laps_last"] == 1.0, (
+        "by default a run is scored at the step its summary.json reached")
 
 
 def test_iqm_and_its_bootstrap_interval():
