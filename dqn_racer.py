@@ -75,7 +75,7 @@ class Args:
                                  minimum=0)
     # Q-learning, eqs. (1)-(6)
     gamma: float = arg(0.99, "discount factor gamma of eq. (1)", minimum=0, maximum=1)
-    n_step: int = arg(1, "n rewards before the bootstrap, eq. (10) (1: (3), (4))", minimum=1,
+    n_step: int = arg(3, "n rewards before the bootstrap, eq. (10) (1: (3), (4))", minimum=1,
                       maximum=100)
     augment: str = arg("none", "shift: random shifts of up to 4 pixels of s and s' in the update "
                        "(DrQ), never when acting", ["none", "shift"])

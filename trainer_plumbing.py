@@ -86,6 +86,9 @@ PAPER_SETTINGS = (
      LESSON),
     ("max_episode_steps", 0, "0 = no limit, as the paper; 5,000 steps cut an endless episode "
      "(truncation bootstraps)", "tutorial.md#2-q-learning-eqs-1-3"),
+    ("n_step", 1, "three rewards before the bootstrap, eq. (10): 8/10 diverse laps first at "
+     "20k-40k steps on seeds 1-5 (median 30k), one-step targets at 100k-150k (median 130k)",
+     f"{RESULTS}#learning-sooner-multi-step-returns-shifts-a-dueling-head"),
 )
 
 

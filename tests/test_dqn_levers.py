@@ -63,8 +63,12 @@ def test_dueling_network_mean_q_is_the_state_value(dqn):
         "with the mean subtracted, the mean over actions of Q(s, .) is V(s)")
 
 
-def test_old_checkpoints_without_dueling_load_as_the_plain_head(dqn):
-    weights, config = plumbing.load_weights("checkpoints/racer.pt")
+def test_old_checkpoints_without_dueling_load_as_the_plain_head(dqn, tmp_path):
+    """A checkpoint written before --dueling existed (its config has no such key)."""
+    content = plumbing.read_verified("checkpoints/racer.pt", "checkpoint")
+    del content["config"]["dueling"], content["config"]["args"]["dueling"]
+    plumbing.save_verified(str(tmp_path / "old.pt"), "checkpoint", content)
+    weights, config = plumbing.load_weights(str(tmp_path / "old.pt"))
     assert config["dueling"] is False
     dqn.make_network(config, torch.device("cpu")).load_state_dict(weights)
 

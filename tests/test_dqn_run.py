@@ -88,18 +88,25 @@ def test_resume_continues_exactly(dqn, tmp_path, smoke_run):
         "the evaluations during training, and so best.pt, must survive a resume unchanged")
 
 
-def test_a_run_from_before_the_added_settings_resumes_as_it_trained(dqn, tmp_path, smoke_run):
-    """A config.json written before Args had target_tau and adam_eps: the run resumes with the
-    values it trained with (hard target copies, torch's Adam eps) and ends as the smoke run."""
-    train(dqn, tmp_path, "old", "--total-steps", "150", "--checkpoint-every", "150")
+def test_a_run_from_before_the_added_settings_resumes_as_it_trained(dqn, tmp_path):
+    """A config.json written before Args had target_tau, adam_eps, n_step...: the run resumes
+    with the values it trained with (hard target copies, torch's Adam eps, one-step targets,
+    where today's defaults differ) and ends as the same run uninterrupted."""
+    defaults = dqn.Args()
+    then = [text for key, value in plumbing.ADDED_SETTINGS.items()
+            if getattr(defaults, key) != value
+            for text in (f"--{key.replace('_', '-')}", str(value))]
+    assert "--n-step" in then, "n = 3 is the default now; the runs before it had n = 1"
+    train(dqn, tmp_path, "whole", *then, "--total-steps", "300", "--checkpoint-every", "150")
+    train(dqn, tmp_path, "old", *then, "--total-steps", "150", "--checkpoint-every", "150")
     config_path = tmp_path / "old" / "config.json"
     config = json.loads(config_path.read_text())
     for key in plumbing.ADDED_SETTINGS:
         del config[key]
     config_path.write_text(json.dumps(config))
     dqn.main(["--resume", str(tmp_path / "old"), "--total-steps", "300"])
-    assert metrics_rows(tmp_path / "old") == metrics_rows(smoke_run[0] / "smoke")
-    assert same_weights(dqn, tmp_path / "old" / "last.pt", smoke_run[0] / "smoke" / "last.pt")
+    assert metrics_rows(tmp_path / "old") == metrics_rows(tmp_path / "whole")
+    assert same_weights(dqn, tmp_path / "old" / "last.pt", tmp_path / "whole" / "last.pt")
 
 
 def test_polyak_tau_1_is_a_copy_after_every_update(dqn, tmp_path):
