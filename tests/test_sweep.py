@@ -230,8 +230,10 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path, capsys):
 
 def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_path, capsys):
     """A config.json written before Args had target_tau (Polyak averaging) holds no such key: the
-    run trained with hard copies, so it is the trial of tau 0 and not of any other tau."""
-    spec = write(tmp_path, "tiny.toml", TINY)
+    run trained with hard copies, so it is the trial of tau 0 and not of any other tau. (Such a
+    run also had one-step targets, the default before n = 3.)"""
+    one_step = TINY.replace("--checkpoint-every 100", "--checkpoint-every 100 --n-step 1")
+    spec = write(tmp_path, "tiny.toml", one_step)
     folder = tmp_path / "tiny" / "a_s1"
     folder.mkdir(parents=True)
     trial = sweep.load_sweep(spec, str(tmp_path)).trials[0]
@@ -239,7 +241,7 @@ def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_p
            if key not in dqn_racer.plumbing.ADDED_SETTINGS}
     (folder / "config.json").write_text(json.dumps(old))
     assert sweep.main([spec, "--runs-dir", str(tmp_path), "--dry-run"]) == 0
-    polyak = write(tmp_path, "tiny.toml", TINY.replace('a = ""', 'a = "--target-tau 0.01"'))
+    polyak = write(tmp_path, "tiny.toml", one_step.replace('a = ""', 'a = "--target-tau 0.01"'))
     assert sweep.main([polyak, "--runs-dir", str(tmp_path), "--dry-run"]) == 2
     assert "was run with --target-tau 0.0, the sweep asks 0.01" in capsys.readouterr().err
 
