@@ -28,8 +28,22 @@ import sys
 import threading
 import time
 
-import numpy as np
-import torch
+
+def interrupted_while_starting(number, frame):
+    """SIGINT in the seconds numpy and torch take to load: one line and exit 130, no traceback."""
+    print("interrupted by SIGINT while starting; nothing was saved", file=sys.stderr)
+    raise SystemExit(130)  # as EXIT_CODES below: 128 + SIGINT
+
+
+# dqn_racer.py imports this module first; a program with its own SIGINT handler keeps it
+STARTING = (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+if STARTING:
+    signal.signal(signal.SIGINT, interrupted_while_starting)
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+if STARTING:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # Settings a checkpoint's network depends on; evaluation and --resume must agree with them.
 NETWORK_KEYS = ("action_set", "obs_mode", "obs_size", "history", "dueling")
@@ -1197,7 +1211,7 @@ class OneLineErrors:
             raise SystemExit(1)
         if isinstance(error, KeyboardInterrupt):  # before a run takes SIGINT over, or after
             print("dqn_racer.py: interrupted by SIGINT; nothing was saved", file=sys.stderr)
-            raise SystemExit(EXIT_CODES["SIGINT"])
+            raise SystemExit(130)  # as EXIT_CODES below: 128 + SIGINT
         return False
 
 

@@ -22,13 +22,12 @@ import sys
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import trainer_plumbing as plumbing  # first: a Ctrl-C while torch loads is one line, exit 130
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-import trainer_plumbing as plumbing
 
 
 def arg(default, help, choices=None, above=None, minimum=None, maximum=None):

@@ -4,6 +4,9 @@ import csv
 import os
 import pathlib
 import stat
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -16,7 +19,7 @@ DATA = pathlib.Path(__file__).parent / "data" / "before_restructure"
 BEFORE = ["--track", "easy", "--obs-size", "36", "--replay-size", "800", "--learning-starts",
           "200", "--eps-decay-steps", "600", "--target-period", "10", "--max-episode-steps", "80",
           "--eval-every", "300", "--episodes", "2", "--eval-laps", "1", "--threads", "1",
-          "--total-steps", "1200", "--checkpoint-every", "600"]
+          "--total-steps", "1200", "--checkpoint-every", "600", "--n-step", "1"]  # one-step then
 
 
 def read_rows(path, leave_out=("steps_per_second",)):
@@ -165,3 +168,29 @@ def test_checkpoint_whose_config_does_not_fit_its_weights_is_refused(dqn, tmp_pa
         dqn.main(["--eval", path])
     err = capsys.readouterr().err
     assert "v9" in err and "checkpoint" in err
+
+
+def test_ctrl_c_while_torch_loads_is_one_line_and_exit_130(tmp_path):
+    """SIGINT in the seconds `import torch` takes when dqn_racer.py starts (sent here by an
+    import hook, as torch begins to load): one line and exit 130, not a KeyboardInterrupt
+    traceback."""
+    probe = tmp_path / "probe.py"
+    probe.write_text(textwrap.dedent(f"""
+        import builtins, os, signal, sys
+        sys.path.insert(0, {str(pathlib.Path(__file__).resolve().parents[1])!r})
+        load = builtins.__import__
+
+        def interrupting(name, *args, **kwargs):
+            if name == "torch" and "torch" not in sys.modules:
+                os.kill(os.getpid(), signal.SIGINT)
+            return load(name, *args, **kwargs)
+
+        builtins.__import__ = interrupting
+        import dqn_racer
+        print("dqn_racer was imported: the SIGINT was lost")
+    """))
+    done = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 130, (done.returncode, done.stderr[-2000:])
+    assert done.stderr.splitlines() == ["interrupted by SIGINT while starting; nothing was saved"]
+    assert done.stdout == ""
