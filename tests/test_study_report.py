@@ -71,6 +71,7 @@ def test_a_screen_run_continued_by_a_longer_study_is_scored_at_the_screens_end(t
 
 
 def test_iqm_and_its_bootstrap_interval():
+    pytest.importorskip("rliable", reason="the interval estimates need the `plots` extra")
     runs = [{"laps_last": v} for v in (0.1, 0.5, 0.6, 0.7, 1.0)]
     iqm, low, high = study_report.interval_estimates({"a": runs}, "laps_last")["a"]
     assert iqm == pytest.approx(0.6), "the IQM of 5 runs is the mean of the middle 3"
@@ -78,6 +79,8 @@ def test_iqm_and_its_bootstrap_interval():
 
 
 def test_write_outputs_table_and_figure(tmp_path):
+    pytest.importorskip("rliable", reason="the report's intervals need the `plots` extra")
+    pytest.importorskip("matplotlib", reason="the report's figure needs the `plots` extra")
     groups = {"a": [{"run": f"a_s{i}", "laps_50k": 0.1 * i, "laps_75k": 0.2 * i,
                      "laps_last": 0.25 * i, "time_to_drive": 10_000 * i, "steady": 1.0}
                     for i in range(1, 4)],
