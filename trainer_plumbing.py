@@ -1211,7 +1211,7 @@ class OneLineErrors:
             raise SystemExit(1)
         if isinstance(error, KeyboardInterrupt):  # before a run takes SIGINT over, or after
             print("dqn_racer.py: interrupted by SIGINT; nothing was saved", file=sys.stderr)
-            raise SystemExit(130)  # as EXIT_CODES below: 128 + SIGINT
+            raise SystemExit(EXIT_CODES["SIGINT"])
         return False
 
 
