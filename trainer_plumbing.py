@@ -239,6 +239,10 @@ def validate(args):
     if args.learning_starts < args.batch_size:
         raise ValueError(f"--learning-starts must be >= --batch-size ({args.batch_size}) so the "
                          f"first minibatch can be drawn, got {args.learning_starts}")
+    if args.lr_decay_start >= args.total_steps:
+        raise ValueError(f"--lr-decay-start {args.lr_decay_start} must be below --total-steps "
+                         f"({args.total_steps}): the learning rate falls from there to 0 at "
+                         f"the end (0: it never falls)")
     if args.double and args.double_bug:
         raise ValueError("--double and --double-bug exclude each other: use --no-double "
                          "--double-bug for the original project's target")
@@ -821,7 +825,8 @@ def check_resume(saved, state, args):
     for name, found, value in settings + [
             (f"the optimizer's {key}", group.get(key, value), value)
             for group, fresh in zip(saved["optimizer"]["param_groups"], groups)
-            for key, value in fresh.items() if key != "params"]:
+            for key, value in fresh.items()
+            if key != "params" and not (key == "lr" and args.lr_decay_start)]:  # it falls
         if found != value:
             raise ValueError(f"{name} is {found!r}, the run's settings give {value!r}")
 

@@ -103,6 +103,8 @@ class Args:
     eps_decay_steps: int = arg(25_000, "agent steps over which epsilon falls linearly", above=0)
     optimizer: str = arg("adam", "update rule", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)", above=0)
+    lr_decay_start: int = arg(0, "from this step the learning rate falls linearly to 0 at "
+                              "--total-steps (0: it never falls)", minimum=0)
     adam_eps: float = arg(1e-8, "Adam epsilon (torch's 1e-8; Rainbow's 1.5e-4)", above=0)
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay", minimum=0, maximum=1)
     rms_momentum: float = arg(0.95, "RMSProp momentum", minimum=0, maximum=1)
@@ -213,8 +215,7 @@ class UniformReplay:
     States are rebuilt on sampling by stacking `history` frames, oldest first, along the channel
     axis. Frames before an episode's first frame are replaced by that first frame (as DQN does).
     A transition is only sampled while all the frames it needs are still stored: the oldest
-    slots, whose earlier frames the write head has overwritten, are skipped.
-    """
+    slots, whose earlier frames the write head has overwritten, are skipped."""
 
     def __init__(self, capacity, frame_shape, history, seed, n_step=1, gamma=0.99, shift=0):
         self.capacity, self.history = capacity, history
@@ -240,11 +241,8 @@ class UniformReplay:
         return slot
 
     def _frame_numbers(self, k):
-        """(B, history+1) frame numbers k, k-1, ... with the walk stopped at an episode start.
-
-        Column 0 is s' 's newest frame, column 1 is s 's newest frame. The walk may step below
-        the oldest stored frame; _valid rejects those transitions.
-        """
+        """(B, history+1) frame numbers k, k-1, ... with the walk stopped at an episode start:
+        column 0 is s' 's newest frame, column 1 s 's. _valid rejects walks below the oldest."""
         # Exercise 2: stacking frames at episode starts
         raise NotImplementedError('Exercise 2, stacking frames at episode starts: the frame '
                                   "numbers of s' and s, newest first, for a batch; a walk back "
@@ -365,10 +363,8 @@ def td_errors(targets, q_taken):
 
 def huber_loss(delta, weights=None):
     """True Huber loss with threshold 1: 0.5 x^2 for |x| <= 1, |x| - 0.5 beyond; batch mean.
-
     Its gradient is x inside and sign(x) outside: continuous, bounded by 1. `weights` (B,) are
-    the importance-sampling weights of prioritized replay (None: all 1).
-    """
+    the importance-sampling weights of prioritized replay (None: all 1)."""
     # Exercise 5: the Huber loss
     raise NotImplementedError('Exercise 5, the Huber loss: the Huber loss with threshold 1 of '
                               'each sample, times its weight (if any), averaged. Our solution '
@@ -405,6 +401,12 @@ def linear_epsilon(step, start, end, decay_steps):
                               'start to end, then stays at end. Our solution uses 1 line.')
 
 
+def late_learning_rate(step, lr, decay_start, total_steps):
+    """lr to step decay_start (0: always), then linear to 0 at total_steps: the policy settles."""
+    return lr if decay_start == 0 or step <= decay_start else linear_epsilon(
+        step - decay_start, lr, 0.0, total_steps - decay_start)
+
+
 # Prioritized replay (Schaul et al. 2016): transitions with a large TD error (6) are replayed
 # more often; importance-sampling weights, annealed with beta, correct the bias.
 def importance_weights(ranks, alpha, beta):
@@ -413,8 +415,7 @@ def importance_weights(ranks, alpha, beta):
     w_i = (N P(i))^-beta / max_j w_j with P(i) proportional to rank_i^-alpha: the most often
     replayed transition (rank 1) gets the smallest weight, the largest weight of a batch is 1.
     ranks: 1-based (B,) ints -> (B,) float32. replay_ext's heap computes the same weights in C++;
-    this copy is the exercise, and tests check that both agree.
-    """
+    this copy is the exercise, and tests check that both agree."""
     ranks = np.asarray(ranks, dtype=np.float64)
     if ranks.size == 0 or ranks.min() < 1:
         raise ValueError(f"ranks must be a non-empty array of 1-based ranks, got {ranks}")
@@ -473,10 +474,7 @@ def q_values(q_net, state, device):
     return q_net(torch.from_numpy(state).unsqueeze(0).to(device))[0].cpu().numpy()
 
 
-class LearnStats(NamedTuple):
-    loss: float
-    mean_q: float
-    td_errors: np.ndarray
+LearnStats = collections.namedtuple("LearnStats", "loss mean_q td_errors")
 
 
 def learn(q_net, target_net, optimizer, batch, args, device):
@@ -612,6 +610,8 @@ def sample_minibatch(state, args, beta, demo_batch):
 
 def update(state, args, device, batch):
     """learn, then new priorities and the target net Q^ (copied every C updates, or averaged)."""
+    state.optimizer.param_groups[0]["lr"] = late_learning_rate(
+        state.step, args.learning_rate, args.lr_decay_start, args.total_steps)
     stats = learn(state.q_net, state.target_net, state.optimizer, batch, args, device)
     agent = slice(None) if batch.demonstration is None else ~batch.demonstration
     state.replay.update_priorities(batch.ids[agent], np.abs(stats.td_errors[agent]))
@@ -674,7 +674,6 @@ def greedy_policy(q_net, device):
     def policy(state, env):
         qs = q_values(q_net, state, device)
         return int(qs.argmax()), qs
-
     return policy
 
 

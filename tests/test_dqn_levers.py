@@ -131,3 +131,40 @@ def test_large_margin_loss_known_answers(dqn):
     dqn.large_margin_loss(q, torch.tensor([2, 2, 0, 0]), 0.8).sum().backward()
     assert q.grad.tolist() == [[0, 0, 0], [0, 1, -1], [0, 0, 0], [-1, 1, 0]], (
         "the gradient raises Q(s, a_E) and lowers the action that beats it, nothing else")
+
+
+def test_late_learning_rate_known_answers(dqn):
+    """lr until the decay starts, then a straight line to 0 at the last step; 0: constant."""
+    lr = dqn.late_learning_rate
+    assert [lr(step, 1e-4, 100_000, 150_000) for step in (0, 100_000, 125_000, 150_000)] == (
+        pytest.approx([1e-4, 1e-4, 5e-5, 0.0])), "1e-4 up to step 100,000, half of it halfway"
+    assert lr(149_999, 1e-4, 0, 150_000) == 1e-4, "decay_start 0: the rate never falls"
+
+
+def test_training_sets_the_falling_learning_rate(dqn, tmp_path, monkeypatch):
+    """Each update uses the rate of its step: after the last update (step 300) it is 0, and a
+    run stopped at step 200 and resumed gives the uninterrupted run's weights."""
+    flags = [*SMALL, "--lr-decay-start", "150", "--total-steps", "300", "--runs-dir",
+             str(tmp_path), "--checkpoint-every", "300"]
+    dqn.main([*flags, "--run-name", "whole"])
+    progress = plumbing.RunFolder.progress
+
+    def stop_at_200(self, state):  # as if Ctrl-C came at step 200
+        progress(self, state)
+        if state.step == 200:
+            self.stop.received = "SIGINT"
+
+    monkeypatch.setattr(plumbing.RunFolder, "progress", stop_at_200)
+    assert dqn.main([*flags, "--run-name", "split"])["step"] == 200
+    monkeypatch.setattr(plumbing.RunFolder, "progress", progress)
+    dqn.main(["--resume", str(tmp_path / "split")])
+    assert same_weights(dqn, tmp_path / "split" / "last.pt", tmp_path / "whole" / "last.pt")
+    resume = plumbing.read_verified(str(tmp_path / "whole" / "resume.pt"), "resume file")
+    rates = [group["lr"] for group in resume["optimizer"]["param_groups"]]
+    assert rates == [0.0], f"the update at step 300 of 300 runs at rate 0, got {rates}"
+
+
+def test_lr_decay_start_past_the_run_is_refused(dqn, tmp_path):
+    with pytest.raises(SystemExit):
+        dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--total-steps", "300",
+                  "--lr-decay-start", "300"])
