@@ -14,6 +14,14 @@ one step, so that short runs and the first part of long ones compare at equal st
 also prints, for each group, each run's mean of the metric over the episodes that ended in the
 last --window steps before the end. Needs the `plots` extra (matplotlib).
 
+Each --metric is a panel of the figure. Those of the greedy evaluations (mean_speed,
+diverse_episodes_with_a_lap, ...) come from evaluations.csv, one unsmoothed point per
+evaluation, and GLOB may also match such CSV files kept alone (results/*_evaluations.csv):
+
+    python experiments/plot_runs.py --metric diverse_episodes_with_a_lap diverse_mean_speed \
+        --until 200000 --out results/dqfd_v4.png --group demos 'runs/dqfd/demos_s*' \
+        --group 'no demos' results/v4_a9_s1_evaluations.csv
+
     python experiments/plot_runs.py --metric loss --until 6000 --smooth 1 --window 1000 \
         --out first_loss.png --group correct 'runs/lab_correct_s*' \
         --group mystery 'runs/lab_mystery_s*'
@@ -33,6 +41,10 @@ import warnings
 import numpy as np
 
 METRICS = ("rolling_reward", "episode_reward", "turns_completed", "loss", "mean_q", "epsilon")
+# the greedy evaluations (evaluations.csv, every --eval-every steps): one value per evaluation
+EVALUATION_METRICS = ("diverse_episodes_with_a_lap", "diverse_mean_speed",
+                      "diverse_mean_turns_completed", "diverse_crashes_per_lap",
+                      "episodes_with_a_lap", "mean_speed", "mean_turns_completed")
 
 
 def read_metric(run_dir, metric, until=None):
@@ -40,9 +52,11 @@ def read_metric(run_dir, metric, until=None):
     (loss and mean Q are empty before learning starts) and, given `until`, episodes that ended
     after that step."""
     steps, values = [], []
-    for row in metrics_rows(run_dir):
+    rows, path = (evaluation_rows(run_dir) if metric in EVALUATION_METRICS
+                  else (metrics_rows(run_dir), os.path.join(run_dir, "metrics.csv")))
+    for row in rows:
         if metric not in row:
-            raise ValueError(f"{os.path.join(run_dir, 'metrics.csv')}: no column {metric!r}")
+            raise ValueError(f"{path}: no column {metric!r}")
         if row[metric] != "" and (until is None or int(row["step"]) <= until):
             steps.append(int(row["step"]))
             values.append(float(row[metric]))
@@ -57,6 +71,16 @@ def metrics_rows(run_dir):
     with open(path, newline="") as f:
         return [{k: v for k, v in row.items() if k != "steps_per_second"}
                 for row in csv.DictReader(f)]
+
+
+def evaluation_rows(run):
+    """(rows, path) of a run's evaluations.csv; `run` is its folder, or such a CSV kept alone
+    (results/*_evaluations.csv of runs whose folders are gone)."""
+    path = run if run.endswith(".csv") else os.path.join(run, "evaluations.csv")
+    if not os.path.isfile(path):
+        raise ValueError(f"{run!r} has no evaluations.csv")
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f)), path
 
 
 def on_grid(steps, values, grid):
@@ -131,7 +155,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--group", nargs=2, action="append", metavar=("LABEL", "GLOB"),
                         help="a curve: its label and a glob of run folders")
-    parser.add_argument("--metric", default="rolling_reward", choices=METRICS)
+    parser.add_argument("--metric", nargs="+", default=["rolling_reward"],
+                        choices=METRICS + EVALUATION_METRICS,
+                        help="one panel each; those of evaluations.csv are not smoothed")
     parser.add_argument("--out", help="the PNG to write")
     parser.add_argument("--smooth", type=int, default=20,
                         help="average each run over its last N episodes first")
@@ -161,23 +187,28 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for label, pattern in args.group:
-        run_dirs = sorted(glob.glob(pattern))
-        if not run_dirs:
-            parser.error(f"--group {label}: no run folder matches {pattern!r}")
-        grid, mean, low, high = group_curves(run_dirs, args.metric, smooth=args.smooth,
-                                             until=args.until)
-        end, means = window_means(run_dirs, args.metric, args.window, args.until)
-        print(f"{label}: {args.metric} over episodes ending in steps {end - args.window}-{end}: "
-              f"mean {np.mean(means):.3g}, runs " + ", ".join(f"{m:.3g}" for m in means))
-        line, = ax.plot(grid, mean, label=f"{label} ({len(run_dirs)} runs)")
-        ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_xlabel("agent steps")
-    ax.set_ylabel(args.metric.replace("_", " "))
-    ax.set_title(args.title or f"{args.metric.replace('_', ' ')} (last {args.smooth} episodes): "
-                 f"mean over runs, band = min-max")
-    ax.legend()
+    fig, axes = plt.subplots(len(args.metric), 1, figsize=(7, 1 + 3 * len(args.metric)),
+                             sharex=True, squeeze=False)
+    for ax, metric in zip(axes[:, 0], args.metric):
+        smooth = 1 if metric in EVALUATION_METRICS else args.smooth
+        for label, pattern in args.group:
+            run_dirs = sorted(glob.glob(pattern))
+            if not run_dirs:
+                parser.error(f"--group {label}: no run folder matches {pattern!r}")
+            grid, mean, low, high = group_curves(run_dirs, metric, smooth=smooth,
+                                                 until=args.until)
+            end, means = window_means(run_dirs, metric, args.window, args.until)
+            print(f"{label}: {metric} over episodes ending in steps {end - args.window}-{end}: "
+                  f"mean {np.mean(means):.3g}, runs " + ", ".join(f"{m:.3g}" for m in means))
+            line, = ax.plot(grid, mean, label=f"{label} ({len(run_dirs)} runs)")
+            ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_ylabel(metric.replace("_", " "))
+        ax.legend()
+    axes[-1, 0].set_xlabel("agent steps")
+    axes[0, 0].set_title(args.title or ", ".join(
+        f"{metric.replace('_', ' ')}" + ("" if metric in EVALUATION_METRICS
+                                           else f" (last {args.smooth} episodes)")
+        for metric in args.metric) + ": mean over runs, band = min-max")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     fig.savefig(args.out, dpi=110)

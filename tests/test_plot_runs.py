@@ -73,3 +73,38 @@ def test_window_means_average_the_last_steps_of_each_run(tmp_path):
     assert end == 80 and means == [1.0, 3.0], "cut at 99: a ends at 80; a: 80, b: 70 in (40, 80]"
     with pytest.raises(ValueError, match="larger --window"):
         plot_runs.window_means([a, b], "rolling_reward", window=40, until=90)  # b ends at 70
+
+
+EVALUATIONS = "step,episodes_with_a_lap,mean_speed,diverse_episodes_with_a_lap,diverse_mean_speed\n"
+
+
+def test_evaluation_metrics_come_from_evaluations_csv(tmp_path):
+    """A run folder's evaluations.csv, or such a CSV kept alone, one unsmoothed value per row."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "evaluations.csv").write_text(EVALUATIONS + "10000,1,0.5,2,0.4\n20000,3,0.7,8,0.9\n")
+    kept = tmp_path / "old_evaluations.csv"
+    kept.write_text(EVALUATIONS + "10000,0,0.1,0,0.2\n20000,1,0.3,4,0.5\n")
+    steps, laps = plot_runs.read_metric(str(run), "diverse_episodes_with_a_lap")
+    assert steps.tolist() == [10000, 20000] and laps.tolist() == [2, 8]
+    grid, mean, low, high = plot_runs.group_curves([str(run), str(kept)], "diverse_mean_speed",
+                                                   points=2)
+    assert grid.tolist() == [0, 20000] and mean[1] == pytest.approx(0.7)
+    assert [low[1], high[1]] == pytest.approx([0.5, 0.9]) and np.isnan(mean[0]), (
+        "the band spans both runs; nothing before step 10,000")
+    with pytest.raises(ValueError, match="no evaluations.csv"):
+        plot_runs.read_metric(str(tmp_path), "mean_speed")
+
+
+def test_one_panel_per_metric(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "evaluations.csv").write_text(EVALUATIONS + "10000,1,0.5,2,0.4\n20000,3,0.7,8,0.9\n")
+    out = tmp_path / "fig.png"
+    plot_runs.main(["--metric", "diverse_episodes_with_a_lap", "diverse_mean_speed", "--group",
+                    "demos", str(run), "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "diverse_episodes_with_a_lap over" in printed and "diverse_mean_speed over" in printed
+    import matplotlib.image
+    assert matplotlib.image.imread(out).shape[0] > 500, "two panels, one above the other"
