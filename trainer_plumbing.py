@@ -1043,6 +1043,7 @@ class RunFolder:
         self.bar = tqdm(total=args.total_steps, initial=state.step, unit="step",
                         dynamic_ncols=True, disable=None)
         self.learning_clock = None  # (wall time, CPU time, step) when learning started
+        self.pretrain_seconds = None  # DQfD: from the start to the first step after pre-training
         self.last_clock = (time.perf_counter(), state.step)
         self.stop.__enter__()
         return self
@@ -1050,6 +1051,8 @@ class RunFolder:
     def progress(self, state):
         """Once per agent step: the progress bar, and the clock of the learning phase."""
         self.bar.update(1)
+        if state.step == 1 and self.args.demo_pretrain_steps:
+            self.pretrain_seconds = time.perf_counter() - self.start_clock
         if self.learning_clock is None and state.step >= self.args.learning_starts:
             self.learning_clock = (time.perf_counter(), time.process_time(), state.step)
 
@@ -1142,6 +1145,8 @@ class RunFolder:
             # CPU seconds of this process: less disturbed than wall time on a shared machine
             summary["learning_steps_per_cpu_second"] = steps / max(cpu, 1e-9)
         summary["wall_seconds"] = time.perf_counter() - self.start_clock
+        if self.pretrain_seconds is not None:  # pre-trained in this attempt, from its start
+            summary["pretrain_seconds"] = self.pretrain_seconds
         summary["peak_rss_mb"] = peak_rss_mb()
         summary["evaluations_bytes"] = os.path.getsize(self.evaluations.path)  # sweep.py's
         text = json.dumps(summary, indent=2).encode()

@@ -82,8 +82,11 @@ def test_learn_adds_the_margin_loss_on_demonstrations_only(dqn):
 def test_pretraining_imitates_the_teacher(dqn, demo_file, tmp_path):
     """200 updates on the teacher's transitions alone, before the agent acts: the greedy action
     on the teacher's own states is the teacher's, by the margin."""
-    train(dqn, tmp_path, "pre", demo_file, "--demo-pretrain-steps", "200", "--learning-starts",
-          "100", "--total-steps", "100", "--checkpoint-every", "100")
+    summary = train(dqn, tmp_path, "pre", demo_file, "--demo-pretrain-steps", "200",
+                    "--learning-starts", "100", "--total-steps", "100", "--checkpoint-every",
+                    "100")
+    assert 0 < summary["pretrain_seconds"] < summary["wall_seconds"], (
+        "summary.json times the pre-training: from the run's start to its first agent step")
     weights, config = plumbing.load_weights(str(tmp_path / "pre" / "last.pt"))
     net = dqn.make_network(config, torch.device("cpu"))
     net.load_state_dict(weights)
