@@ -116,10 +116,10 @@ def test_pinned_torch_is_explained():
     assert "torch==2.13.0" in " ".join(bash_lines()) and "`torch==2.13.0` is pinned" in README
 
 
-@pytest.mark.parametrize("name", ["racer.pt", "racer_traffic.pt"])
+@pytest.mark.parametrize("name", ["racer.pt", "racer_v4.pt", "racer_traffic.pt"])
 def test_the_shipped_agents_load_and_drive(dqn, tmp_path, name):
-    """The README's first commands after the install: checkpoints/racer.pt and racer_traffic.pt,
-    weights only, <= 8 MB each."""
+    """The README's first commands after the install: checkpoints/racer.pt, racer_v4.pt and
+    racer_traffic.pt, weights only, <= 8 MB each."""
     path = ROOT / "checkpoints" / name
     assert path.is_file(), f"checkpoints/{name} is shipped and the README drives it"
     assert path.stat().st_size <= 8 * 2**20, f"checkpoints/{name} must stay <= 8 MB"
