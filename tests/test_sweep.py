@@ -40,8 +40,9 @@ groups = { A = "a", B = "b" }
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning",
-             _system_config={"worker_niceness": 0})  # as the sweep starts its own
+    # "local": a new instance even where `ray start` left a cluster running (as the sweep does)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             logging_level="warning", _system_config={"worker_niceness": 0})
     yield
     ray.shutdown()
 
