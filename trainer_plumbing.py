@@ -56,7 +56,7 @@ RESUMABLE_KEYS = ("resume", "total_steps", "device", "threads", "checkpoint_ever
 # Settings that Args gained after runs had started, each with the value that reproduces how a
 # run without it trained: such a run resumes with that value (saved_settings).
 ADDED_SETTINGS = {"target_tau": 0.0, "adam_eps": 1e-8, "n_step": 1, "augment": "none",
-                  **ADDED_NETWORK_KEYS}
+                  "lr_decay_start": 0, **ADDED_NETWORK_KEYS}
 FORMAT_VERSION = 2  # of the weights and resume files; version 1 (pickle) is refused
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shells report it
 

@@ -1,6 +1,8 @@
 """trainer_plumbing on its own: checksums, atomic writes, append-only CSV logs, and a short run
 of the restructured trainer against the metrics the single-file trainer wrote before."""
 import csv
+import dataclasses
+import json
 import os
 import pathlib
 import stat
@@ -194,3 +196,16 @@ def test_ctrl_c_while_torch_loads_is_one_line_and_exit_130(tmp_path):
     assert done.returncode == 130, (done.returncode, done.stderr[-2000:])
     assert done.stderr.splitlines() == ["interrupted by SIGINT while starting; nothing was saved"]
     assert done.stdout == ""
+
+
+def test_config_files_of_earlier_versions_read_as_todays_settings(dqn):
+    """A config.json that dqn_racer.py wrote before Args gained its newest fields (this one on
+    2026-12-20, before --lr-decay-start): every field it lacks has its ADDED_SETTINGS value, so
+    --resume takes it. A field added to Args without an ADDED_SETTINGS entry fails here."""
+    path = pathlib.Path(__file__).parent / "data" / "old_configs" / "levers_dueling_s1.json"
+    config = plumbing.saved_settings(json.loads(path.read_text()), str(path))
+    fields = {f.name for f in dataclasses.fields(dqn.Args)}
+    assert set(config) == fields, (
+        f"Args fields without a value for older runs (add them to ADDED_SETTINGS): "
+        f"{sorted(fields - set(config))}")
+    assert config["lr_decay_start"] == 0, "the runs before the flag had a constant rate"
