@@ -164,7 +164,10 @@ def test_training_sets_the_falling_learning_rate(dqn, tmp_path, monkeypatch):
     assert rates == [0.0], f"the update at step 300 of 300 runs at rate 0, got {rates}"
 
 
-def test_lr_decay_start_past_the_run_is_refused(dqn, tmp_path):
-    with pytest.raises(SystemExit):
+def test_lr_decay_start_past_the_run_is_refused(dqn, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stopped:
         dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--total-steps", "300",
                   "--lr-decay-start", "300"])
+    assert stopped.value.code == 2
+    assert "--lr-decay-start 300 must be below --total-steps (300)" in capsys.readouterr().err, (
+        "the refusal names the flag and the run's length")
