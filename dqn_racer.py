@@ -395,7 +395,9 @@ def linear_epsilon(step, start, end, decay_steps):
 
 
 def late_learning_rate(step, lr, decay_start, total_steps):
-    """lr to step decay_start (0: always), then linear to 0 at total_steps: the policy settles."""
+    """Eq. (13): lr_t = lr up to t = N = decay_start (0: always), then lr (T - t) / (T - N), a
+    line to 0 at T = total_steps: the updates shrink and the policy settles."""
+    # Exercise 13 (eq. 13): the late learning rate
     return lr if decay_start == 0 or step <= decay_start else linear_epsilon(
         step - decay_start, lr, 0.0, total_steps - decay_start)
 

@@ -402,9 +402,13 @@ def linear_epsilon(step, start, end, decay_steps):
 
 
 def late_learning_rate(step, lr, decay_start, total_steps):
-    """lr to step decay_start (0: always), then linear to 0 at total_steps: the policy settles."""
-    return lr if decay_start == 0 or step <= decay_start else linear_epsilon(
-        step - decay_start, lr, 0.0, total_steps - decay_start)
+    """Eq. (13): lr_t = lr up to t = N = decay_start (0: always), then lr (T - t) / (T - N), a
+    line to 0 at T = total_steps: the updates shrink and the policy settles."""
+    # Exercise 13 (eq. 13): the late learning rate
+    raise NotImplementedError('Exercise 13 (eq. 13), the late learning rate: lr until '
+                              'decay_start, then a straight line down to 0 at total_steps; '
+                              'decay_start 0 means the rate never falls. Our solution uses 2 '
+                              'lines (linear_epsilon helps).')
 
 
 # Prioritized replay (Schaul et al. 2016): transitions with a large TD error (6) are replayed

@@ -1,4 +1,4 @@
-"""The graders of the twelve exercises (exercises/README.md). Each check_N(m) tries module m's
+"""The graders of the thirteen exercises (exercises/README.md). Each check_N(m) tries module m's
 function on inputs whose answer is known and, where the result is wrong, says which classic
 mistake it matches, without giving away the formula; every message shows the inputs.
 tests/test_exercises.py runs them on the module under test; tests/test_exercise_kit.py shows
@@ -388,3 +388,23 @@ def check_12(m):
     loss.sum().backward()
     grade(q.grad, [[0, 0, 0], [0, 1, -1], [0, 0, 0], [-1, 1, 0]], [],
           f"{what}, the gradient of the summed loss with respect to q")
+
+
+def check_13(m):
+    """late_learning_rate, eq. (13): constant to decay_start, then a line to 0 at total_steps."""
+    steps = (0, 100, 150, 200, 300)
+    what = ("late_learning_rate(step 0, 100, 150, 200, 300; lr 0.5, decay_start 100, "
+            "total_steps 300)")
+    got = [m.late_learning_rate(step, 0.5, 100, 300) for step in steps]
+    grade(got, [0.5, 0.5, 0.375, 0.25, 0.0], [
+        ([0.5, 1 / 3, 0.25, 1 / 6, 0.0], "your rate falls from step 0; it stays at lr until "
+                                         "decay_start"),
+        ([0.5, 0.5, 5 / 12, 1 / 3, 1 / 6], "your rate reaches 0 total_steps after decay_start; "
+                                           "it must reach 0 at total_steps, the run's last step"),
+        ([0.5, 0.5, 0.125, 0.25, 0.5], "your rate rises back to lr; it falls from lr to 0"),
+    ], what)
+    what = "late_learning_rate(step 200; lr 0.5, decay_start 0, total_steps 300)"
+    grade(m.late_learning_rate(200, 0.5, 0, 300), 0.5, [
+        (1 / 6, "decay_start 0 means the rate never falls (the runs before the option), not "
+                "that it falls from step 0"),
+    ], what)

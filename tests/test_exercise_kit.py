@@ -1,5 +1,5 @@
 """The classroom kit: the starter is generated from dqn_racer.py and is up to date, putting the
-solutions back gives dqn_racer.py, the untouched starter shows the twelve exercises first and in
+solutions back gives dqn_racer.py, the untouched starter shows the thirteen exercises first and in
 their order, each grader names a classic mistake planted in a copy and passes correct answers,
 every message shows its inputs, the docs list what the kit names, and a run of one's own copy
 names that copy in its closing line."""
@@ -34,7 +34,7 @@ def test_putting_the_solutions_back_gives_the_trainer():
     solution = (ROOT / "dqn_racer.py").read_text()
     starter = (ROOT / "exercises" / "dqn_racer_starter.py").read_text()
     assert make_starter.put_back(starter, solution) == solution
-    assert starter.count("raise NotImplementedError(") == len(make_starter.HINTS) == 12
+    assert starter.count("raise NotImplementedError(") == len(make_starter.HINTS) == 13
 
 
 def run_pytest(tmp_path, source, *arguments):
@@ -48,7 +48,7 @@ def run_pytest(tmp_path, source, *arguments):
 
 def test_the_untouched_starter_shows_the_exercises_first_in_their_order(tmp_path):
     """The whole graded run, as a student starts it: its first messages are exercises 1, 2, ...,
-    12, one line each; the tests of the whole trainer that need an exercise are skipped, not
+    13, one line each; the tests of the whole trainer that need an exercise are skipped, not
     errors printed before them."""
     result = run_pytest(tmp_path, (ROOT / "exercises" / "dqn_racer_starter.py").read_text())
     assert result.returncode == 1, result.stdout[-3000:]
@@ -241,6 +241,16 @@ MISTAKES = [
         MARGIN_LOSS, f"return ({MARGIN_LOSS[7:]}).mean()")), "a loss per sample"),
     (12, "large_margin_loss", ("large_margin_loss", (
         MARGIN_LOSS, f"return ({MARGIN_LOSS[7:]}).detach()")), "keep its gradient"),
+    (13, "late_learning_rate", ("late_learning_rate", (
+        "decay_start == 0 or step <= decay_start else linear_epsilon(\n"
+        "        step - decay_start, lr, 0.0, total_steps - decay_start)",
+        "decay_start == 0 else linear_epsilon(step, lr, 0.0, total_steps)")), "falls from step 0"),
+    (13, "late_learning_rate", ("late_learning_rate", (
+        "total_steps - decay_start)", "total_steps)")), "reaches 0 total_steps after"),
+    (13, "late_learning_rate", ("late_learning_rate", (
+        "step - decay_start, lr, 0.0,", "step - decay_start, 0.0, lr,")), "rises back to lr"),
+    (13, "late_learning_rate", ("late_learning_rate", ("decay_start == 0 or ", "")),
+     "means the rate never falls"),
 ]
 
 
@@ -299,7 +309,8 @@ INPUTS_SHOWN = {1: ("q_learning_target", "rewards [1, 0, -1]"),
                 8: ("linear_beta", "step 0, 50, 100, 250"),
                 9: ("linear_epsilon", "step 0, 50, 100, 150, 300"),
                 11: ("n_step_returns", "last [[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0]"),
-                12: ("large_margin_loss", "demo_actions [2, 2, 0, 0]")}
+                12: ("large_margin_loss", "demo_actions [2, 2, 0, 0]"),
+                13: ("late_learning_rate", "step 0, 100, 150, 200, 300")}
 
 
 @pytest.mark.parametrize("number", sorted(INPUTS_SHOWN))
