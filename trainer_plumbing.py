@@ -67,27 +67,28 @@ EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shel
 # ---------------------------------------------------------------------------------------------
 
 RESULTS = "results/README.md"
+ARCHIVE = "results/archive.md"  # superseded studies
 LESSON = "tutorial.md#16-making-it-drive-what-mattered"
 PAPER_SETTINGS = (
     ("optimizer", "rmsprop", "Adam's best weights drove full laps on more seeds within 150k steps",
-     f"{RESULTS}#adam-instead-of-rmsprop-the-default-run-three-seeds"),
+     f"{ARCHIVE}#adam-instead-of-rmsprop-the-default-run-three-seeds"),
     ("rms_momentum", 0.95, "same value (used by RMSProp only)", "paper, Methods"),
     ("rms_alpha", 0.95, "same value (used by RMSProp only)", "original_game.md B8"),
     ("rms_eps", 0.1, "same damping: TensorFlow's 0.01 inside the square root is about torch's 0.1 "
-     "outside it", f"{RESULTS}#rmsprop-damping-eps-01-against-001-three-seeds"),
+     "outside it", f"{ARCHIVE}#rmsprop-damping-eps-01-against-001-three-seeds"),
     ("learning_rate", 1e-4, "same value (the paper's best, Figures 7 and 8)",
      f"{RESULTS}#figures-7-and-8-learning-rates-1e-3-1e-4-1e-5"),
     ("replay_size", 300_000, "100k RGB frames are 2.1 GB: a run fits in 4 GB of memory",
      "BENCHMARKS.md"),
     ("learning_starts", 50_000, "learning from step 5,000 with epsilon over 25,000 steps drove "
      "sooner on 4 of 5 seeds (median 100k against 130k) with better final weights",
-     f"{RESULTS}#learning-sooner-on-five-seeds"),
+     f"{ARCHIVE}#learning-sooner-on-five-seeds"),
     ("eps_start", 1.0, "same value", "original_game.md B8"),
     ("eps_end", 0.1, "greedier at the end: exploring at 0.1 ends most episodes within a few "
      "curves", LESSON),
     ("eps_decay_steps", 500_000, "with 500k a 150k-step run explores at 0.73 to its end and the "
      "replay holds little but the first curves; 25k goes with learning from step 5,000",
-     f"{RESULTS}#learning-sooner-on-five-seeds"),
+     f"{ARCHIVE}#learning-sooner-on-five-seeds"),
     ("target_period", 10_000, "counted in gradient updates, as the paper's code (40,000 agent "
      "steps); 250 copies the target about 145 times in 150k steps, 10,000 three times", LESSON),
     ("loss", "paper", "eq. (5) has no 1/2: its gradient jumps from 2 down to 1 where x crosses 1; "
@@ -103,6 +104,10 @@ PAPER_SETTINGS = (
     ("n_step", 1, "three rewards before the bootstrap, eq. (10): 8/10 diverse laps first at "
      "20k-40k steps on seeds 1-5 (median 30k), one-step targets at 100k-150k (median 130k)",
      f"{RESULTS}#learning-sooner-multi-step-returns-shifts-a-dueling-head"),
+    ("lr_decay_start", 0, "the rate falls on a line from step 50,000 to 0 at the end, eq. (13): "
+     "final weights lapped from 38, 38, 38, 38, 36 of 40 held-out diverse starts on seeds 1-5 "
+     "(a constant rate: 35, 37, 32, 36, 36); 0 keeps it constant",
+     f"{RESULTS}#a-learning-rate-that-falls-late-the-default-five-seeds"),
 )
 
 
@@ -239,10 +244,6 @@ def validate(args):
     if args.learning_starts < args.batch_size:
         raise ValueError(f"--learning-starts must be >= --batch-size ({args.batch_size}) so the "
                          f"first minibatch can be drawn, got {args.learning_starts}")
-    if args.lr_decay_start >= args.total_steps:
-        raise ValueError(f"--lr-decay-start {args.lr_decay_start} must be below --total-steps "
-                         f"({args.total_steps}): the learning rate falls from there to 0 at "
-                         f"the end (0: it never falls)")
     if args.double and args.double_bug:
         raise ValueError("--double and --double-bug exclude each other: use --no-double "
                          "--double-bug for the original project's target")
@@ -649,8 +650,8 @@ def check_weights_fit(make_network, args, weights, path):
     try:
         make_network(network_config(args), torch.device("cpu")).load_state_dict(weights)
     except (RuntimeError, KeyError, TypeError) as error:
-        raise RunFileError(f"checkpoint {path!r}: its weights do not fit the network of its config "
-                         f"{network_config(args)}: {first_line(error)}") from None
+        raise RunFileError(f"checkpoint {path!r}: its weights do not fit the network of its "
+                           f"config {network_config(args)}: {first_line(error)}") from None
 
 
 def upgrade_checkpoint(old_path, new_path):

@@ -11,8 +11,9 @@ a full lap in 8 of 10, and the steadiness after it, the share of the later evalu
 
 Per variant the scores are summarised the way Agarwal et al. (2021, "Deep RL at the Edge of the
 Statistical Precipice") ask for few runs: the interquartile mean (IQM) over runs with a
-stratified bootstrap 95% interval, and a performance profile (the share of runs scoring above
-each tau). A run that never drove counts as taking its total steps plus one evaluation period.
+stratified bootstrap 95% interval, a performance profile (the share of runs scoring above each
+tau), and the probability of improvement of each variant's final weights over the first
+variant's (and the peers'). A run that never drove counts as taking its total steps plus one evaluation period.
 rliable, matplotlib: the `plots` extra.
 """
 import argparse
@@ -135,8 +136,33 @@ def interval_estimates(groups, score, seed=0):
                    float(intervals[name][1, 0])) for name in table}
 
 
-def report_lines(groups):
-    """Text table: per variant and score, the IQM [95% interval] and the runs' values."""
+def improvement_estimates(groups, against, score="laps_last", seed=0):
+    """{(x, y): (P(X > Y), low, high)} for each variant x not in `against` and each y in it:
+    rliable's probability of improvement, the chance that a run of x scores higher than one of y
+    (a tie counts half), with a stratified bootstrap 95% interval. A lower bound above 0.5 says
+    x beats y; the IQM intervals of x and y may still touch (they are not paired)."""
+    from rliable import library, metrics
+
+    table = {name: np.array([[run[score]] for run in runs if run.get(score) is not None
+                             and not math.isnan(run[score])]) for name, runs in groups.items()}
+    pairs = {(x, y): (table[x], table[y]) for x in table for y in against
+             if x not in against and y in table and len(table[x]) and len(table[y])}
+    if not pairs:
+        return {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        points, intervals = library.get_interval_estimates(
+            {f"{x} > {y}": arrays for (x, y), arrays in pairs.items()},
+            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
+            reps=BOOTSTRAP_REPS, random_state=np.random.RandomState(seed))
+    return {(x, y): (float(points[f"{x} > {y}"][0]), float(intervals[f"{x} > {y}"][0, 0]),
+                     float(intervals[f"{x} > {y}"][1, 0])) for x, y in pairs}
+
+
+def report_lines(groups, against=None):
+    """Text table: per variant and score, the IQM [95% interval] and the runs' values; then the
+    probability of improvement of the final weights' laps over each of `against` (default: the
+    first variant, today's default)."""
     estimates = {score: interval_estimates(groups, score) for score in SCORES}
     lines = ["IQM over runs [stratified bootstrap 95% interval]; laps: share of 40 held-out "
              "diverse episodes with a full lap (seeds 200-239); time to drive: first evaluation "
@@ -154,13 +180,19 @@ def report_lines(groups):
                 "{:,.0f} [{:,.0f}, {:,.0f}]" if score == "time_to_drive"
                 else "{:.3f} [{:.3f}, {:.3f}]").format(*estimate)
             lines.append(f"  {score:14s} {text:28s} runs: {shown}")
+    improvements = improvement_estimates(groups, against or list(groups)[:1])
+    if improvements:
+        lines.append("probability of improvement, laps_last: P(a run of X laps more than one "
+                     "of Y) [95% interval]")
+    lines += [f"  P({x} > {y}) = {p:.2f} [{low:.2f}, {high:.2f}]"
+              for (x, y), (p, low, high) in improvements.items()]
     return lines, estimates
 
 
-def write_outputs(groups, out_prefix):
+def write_outputs(groups, out_prefix, against=None):
     """<out>_heldout.csv (one row per run), <out>_rliable.png (IQM with intervals per score and
-    the performance profile of the final weights); returns the text table."""
-    lines, estimates = report_lines(groups)
+    the performance profile of the final weights); returns the text table (report_lines)."""
+    lines, estimates = report_lines(groups, against)
     os.makedirs(os.path.dirname(os.path.abspath(out_prefix)), exist_ok=True)
     with open(f"{out_prefix}_heldout.csv", "w", newline="") as f:
         writer = csv.writer(f)

@@ -164,10 +164,14 @@ def test_training_sets_the_falling_learning_rate(dqn, tmp_path, monkeypatch):
     assert rates == [0.0], f"the update at step 300 of 300 runs at rate 0, got {rates}"
 
 
-def test_lr_decay_start_past_the_run_is_refused(dqn, tmp_path, capsys):
-    with pytest.raises(SystemExit) as stopped:
-        dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--total-steps", "300",
-                  "--lr-decay-start", "300"])
-    assert stopped.value.code == 2
-    assert "--lr-decay-start 300 must be below --total-steps (300)" in capsys.readouterr().err, (
-        "the refusal names the flag and the run's length")
+def test_a_run_that_ends_before_the_decay_keeps_its_rate(dqn, tmp_path):
+    """The default --lr-decay-start (50,000) lies past a short run's end: its rate stays lr."""
+    lr = dqn.late_learning_rate
+    assert [lr(step, 1e-4, 500, 300) for step in (0, 150, 300)] == [1e-4] * 3
+    summary = dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--run-name", "run",
+                        "--total-steps", "300"])
+    resume = plumbing.read_verified(str(tmp_path / "run" / "resume.pt"), "resume file")
+    rates = [group["lr"] for group in resume["optimizer"]["param_groups"]]
+    default = dqn.Args()
+    assert summary["step"] == 300 and rates == [default.learning_rate], (
+        f"a 300-step run with --lr-decay-start {default.lr_decay_start} ends at lr, got {rates}")

@@ -78,6 +78,21 @@ def test_iqm_and_its_bootstrap_interval():
     assert low < iqm < high and 0.1 <= low and high <= 1.0
 
 
+def test_probability_of_improvement_counts_pairs_of_runs():
+    """P(X > Y) over the 2 x 2 pairs of runs: 0.9 beats 0.8 and 0.7, 0.8 ties 0.8 (a half) and
+    beats 0.7: 3.5 of 4. Only variants outside `against` are compared with those in it."""
+    pytest.importorskip("rliable", reason="the interval estimates need the `plots` extra")
+    groups = {"base": [{"laps_last": v} for v in (0.8, 0.7)],
+              "new": [{"laps_last": v} for v in (0.9, 0.8)]}
+    estimates = study_report.improvement_estimates(groups, ["base"])
+    assert list(estimates) == [("new", "base")]
+    p, low, high = estimates["new", "base"]
+    assert p == pytest.approx(0.875) and 0.0 <= low <= p <= high <= 1.0
+    lines, _ = study_report.report_lines(groups)
+    assert any(line.startswith("  P(new > base) = 0.88 [") for line in lines), (
+        "the report compares each variant with the first")
+
+
 def test_write_outputs_table_and_figure(tmp_path):
     pytest.importorskip("rliable", reason="the report's intervals need the `plots` extra")
     pytest.importorskip("matplotlib", reason="the report's figure needs the `plots` extra")

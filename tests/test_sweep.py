@@ -232,8 +232,10 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path, capsys):
 def test_a_folder_from_before_a_setting_existed_is_that_settings_old_value(tmp_path, capsys):
     """A config.json written before Args had target_tau (Polyak averaging) holds no such key: the
     run trained with hard copies, so it is the trial of tau 0 and not of any other tau. (Such a
-    run also had one-step targets, the default before n = 3.)"""
-    one_step = TINY.replace("--checkpoint-every 100", "--checkpoint-every 100 --n-step 1")
+    run also had one-step targets and a constant learning rate, the defaults before n = 3 and
+    --lr-decay-start 50000.)"""
+    one_step = TINY.replace("--checkpoint-every 100",
+                            "--checkpoint-every 100 --n-step 1 --lr-decay-start 0")
     spec = write(tmp_path, "tiny.toml", one_step)
     folder = tmp_path / "tiny" / "a_s1"
     folder.mkdir(parents=True)

@@ -260,7 +260,8 @@ def test_the_paper_settings_table_is_the_preset(dqn):
                 for number, (name, paper, _, _) in enumerate(plumbing.PAPER_SETTINGS, 1)]
     assert [tuple(cell.strip() for cell in row) for row in rows] == expected, (
         "tutorial section 11's table must match PAPER_SETTINGS and the Args defaults")
-    anchors = {ROOT / "results" / "README.md": None, ROOT / "tutorial.md": None}
+    anchors = {ROOT / "results" / "README.md": None, ROOT / "results" / "archive.md": None,
+               ROOT / "tutorial.md": None}
     for path in anchors:
         anchors[path] = {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
                          for h in re.findall(r"^#+ (.+)$", path.read_text(), re.M)}
