@@ -103,8 +103,8 @@ class Args:
     eps_decay_steps: int = arg(25_000, "agent steps over which epsilon falls linearly", above=0)
     optimizer: str = arg("adam", "update rule", ["rmsprop", "adam", "adagrad"])
     learning_rate: float = arg(1e-4, "learning rate (the paper's best: 1e-4)", above=0)
-    lr_decay_start: int = arg(0, "from this step the learning rate falls linearly to 0 at "
-                              "--total-steps (0: it never falls)", minimum=0)
+    lr_decay_start: int = arg(50_000, "from this step the learning rate falls linearly to 0 at "
+                              "--total-steps, eq. (13) (0 or past the end: never)", minimum=0)
     adam_eps: float = arg(1e-8, "Adam epsilon (torch's 1e-8; Rainbow's 1.5e-4)", above=0)
     rms_alpha: float = arg(0.95, "RMSProp squared-gradient decay", minimum=0, maximum=1)
     rms_momentum: float = arg(0.95, "RMSProp momentum", minimum=0, maximum=1)
