@@ -823,12 +823,16 @@ def check_resume(saved, state, args):
         raise ValueError(f"replay.actions or episode_actions hold actions outside 0..{n - 1}")
     settings = [(f"the heap's {key}", replay["heap"][key], reference["replay"]["heap"][key])
                 for key in ("capacity", "alpha", "batch_size") if "heap" in replay]
+    falling = 0 < args.lr_decay_start < step  # then late_learning_rate lies in [0, lr]
     for name, found, value in settings + [
             (f"the optimizer's {key}", group.get(key, value), value)
             for group, fresh in zip(saved["optimizer"]["param_groups"], groups)
-            for key, value in fresh.items()
-            if key != "params" and not (key == "lr" and args.lr_decay_start)]:  # it falls
-        if found != value:
+            for key, value in fresh.items() if key != "params"]:
+        if falling and name == "the optimizer's lr":
+            if not (isinstance(found, float) and 0 <= found <= value):
+                raise ValueError(f"{name} is {found!r}, the run's falling rate lies in "
+                                 f"[0, {value!r}] after step {args.lr_decay_start}")
+        elif found != value:
             raise ValueError(f"{name} is {found!r}, the run's settings give {value!r}")
 
 
