@@ -1004,6 +1004,7 @@ class RunFolder:
             os.makedirs(self.dir, exist_ok=True)
             self.lock = hold_run_folder(self.dir)
             if os.path.exists(os.path.join(self.dir, "config.json")):  # checked once it is ours
+                self.lock.close()
                 raise RunFileError(f"{self.dir} already holds a run; continue it with --resume "
                                    f"or choose another --run-name")
             self.args = args = dataclasses.replace(args, run_name=name)
@@ -1018,6 +1019,13 @@ class RunFolder:
         return self.stop.received
 
     def __enter__(self):
+        try:
+            return self._open()
+        except BaseException:  # a refused resume file: free the folder for the next attempt
+            self.lock.close()
+            raise
+
+    def _open(self):
         args, state = self.args, self.state
         clean_stale_temporary_files(self.dir)
         saved = None

@@ -358,17 +358,26 @@ def test_a_resume_file_holding_what_the_run_cannot_use_is_refused(dqn, finished,
     assert snapshot(run) == before
 
 
+def test_a_second_run_of_the_same_name_is_refused_and_the_first_resumes(dqn, tmp_path, capsys):
+    """Training into a folder that holds a run is one line naming --resume; the refused attempt
+    lets go of the folder, so the same process can then resume it."""
+    flags = [*TINY, "--runs-dir", str(tmp_path), "--run-name", "mine"]
+    dqn.main([*flags, "--total-steps", "40"])
+    code, err = refused_in_one_line(dqn, capsys, [*flags, "--total-steps", "40"])
+    assert code == 2 and "already holds a run; continue it with --resume" in err, err
+    assert dqn.main(["--resume", str(tmp_path / "mine"), "--total-steps", "80"])["step"] == 80
+
+
 def test_a_falling_rate_is_checked_against_its_range(dqn, tmp_path, capsys):
     """Past --lr-decay-start the saved rate may be any value in [0, lr], since the line depends
     on --total-steps, which a resume may change; above lr it is refused."""
     dqn.main([*TINY, "--total-steps", "120", "--lr-decay-start", "40", "--runs-dir",
               str(tmp_path), "--run-name", "falling"])
-    run, crafted = tmp_path / "falling", tmp_path / "crafted"
-    copy_run(run, crafted)
-    rewrite_resume_file(crafted, lambda c: c["optimizer"]["param_groups"][0].update(lr=10.0))
-    code, err = refused_in_one_line(dqn, capsys, ["--resume", str(crafted), "--total-steps",
-                                                  "160"])
+    run = tmp_path / "falling"
+    rewrite_resume_file(run, lambda c: c["optimizer"]["param_groups"][0].update(lr=10.0))
+    code, err = refused_in_one_line(dqn, capsys, ["--resume", str(run), "--total-steps", "160"])
     assert code == 2 and "lr is 10.0, the run's falling rate lies in [0, 0.0001]" in err, err
+    # the refused attempt let go of the run folder: the same process resumes it at once
     rewrite_resume_file(run, lambda c: c["optimizer"]["param_groups"][0].update(lr=5e-5))
     assert dqn.main(["--resume", str(run), "--total-steps", "160"])["step"] == 160
 
