@@ -13,8 +13,8 @@ Per variant the scores are summarised the way Agarwal et al. (2021, "Deep RL at 
 Statistical Precipice") ask for few runs: the interquartile mean (IQM) over runs with a
 stratified bootstrap 95% interval, a performance profile (the share of runs scoring above each
 tau), and the probability of improvement of each variant's final weights over the first
-variant's (and the peers'). A run that never drove counts as taking its total steps plus one evaluation period.
-rliable, matplotlib: the `plots` extra.
+variant's (and the peers'). A run that never drove counts as taking its total steps plus one
+evaluation period. rliable, matplotlib: the `plots` extra.
 """
 import argparse
 import contextlib
@@ -117,13 +117,18 @@ def run_scores(folder, until=None, config=None):
     return scores
 
 
+def score_table(groups, score):
+    """{variant: (runs, 1) array} of one score, runs without it left out (rliable's layout)."""
+    return {name: np.array([[run[score]] for run in runs if run.get(score) is not None
+                            and not math.isnan(run[score])]) for name, runs in groups.items()}
+
+
 def interval_estimates(groups, score, seed=0):
     """{variant: (IQM, low, high)} of one score over each variant's runs (stratified bootstrap
     95% intervals of rliable; one task, so the strata are the runs themselves)."""
     from rliable import library, metrics
 
-    table = {name: np.array([[run[score]] for run in runs if run.get(score) is not None
-                             and not math.isnan(run[score])]) for name, runs in groups.items()}
+    table = score_table(groups, score)
     table = {name: values for name, values in table.items() if len(values)}
     if not table:
         return {}
@@ -143,8 +148,7 @@ def improvement_estimates(groups, against, score="laps_last", seed=0):
     x beats y; the IQM intervals of x and y may still touch (they are not paired)."""
     from rliable import library, metrics
 
-    table = {name: np.array([[run[score]] for run in runs if run.get(score) is not None
-                             and not math.isnan(run[score])]) for name, runs in groups.items()}
+    table = score_table(groups, score)
     pairs = {(x, y): (table[x], table[y]) for x in table for y in against
              if x not in against and y in table and len(table[x]) and len(table[y])}
     if not pairs:
