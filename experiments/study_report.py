@@ -123,22 +123,27 @@ def score_table(groups, score):
                             and not math.isnan(run[score])]) for name, runs in groups.items()}
 
 
-def interval_estimates(groups, score, seed=0):
-    """{variant: (IQM, low, high)} of one score over each variant's runs (stratified bootstrap
-    95% intervals of rliable; one task, so the strata are the runs themselves)."""
-    from rliable import library, metrics
+def bootstrap(table, statistic, seed):
+    """{key: (point, low, high)}: rliable's estimate of statistic(*table[key]) with a stratified
+    bootstrap 95% interval (one task, so the strata are the runs themselves)."""
+    from rliable import library
 
-    table = score_table(groups, score)
-    table = {name: values for name, values in table.items() if len(values)}
-    if not table:
-        return {}
     with warnings.catch_warnings():  # arch's notice that RandomState will be replaced
         warnings.simplefilter("ignore", FutureWarning)
         points, intervals = library.get_interval_estimates(
-            table, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=BOOTSTRAP_REPS,
-            random_state=np.random.RandomState(seed))
-    return {name: (float(points[name][0]), float(intervals[name][0, 0]),
-                   float(intervals[name][1, 0])) for name in table}
+            table, statistic, reps=BOOTSTRAP_REPS, random_state=np.random.RandomState(seed))
+    return {key: (float(points[key][0]), float(intervals[key][0, 0]),
+                  float(intervals[key][1, 0])) for key in table}
+
+
+def interval_estimates(groups, score, seed=0):
+    """{variant: (IQM, low, high)} of one score over each variant's runs."""
+    from rliable import metrics
+
+    table = {name: values for name, values in score_table(groups, score).items() if len(values)}
+    if not table:
+        return {}
+    return bootstrap(table, lambda x: np.array([metrics.aggregate_iqm(x)]), seed)
 
 
 def improvement_estimates(groups, against, score="laps_last", seed=0):
@@ -146,21 +151,15 @@ def improvement_estimates(groups, against, score="laps_last", seed=0):
     rliable's probability of improvement, the chance that a run of x scores higher than one of y
     (a tie counts half), with a stratified bootstrap 95% interval. A lower bound above 0.5 says
     x beats y; the IQM intervals of x and y may still touch (they are not paired)."""
-    from rliable import library, metrics
+    from rliable import metrics
 
     table = score_table(groups, score)
     pairs = {(x, y): (table[x], table[y]) for x in table for y in against
              if x not in against and y in table and len(table[x]) and len(table[y])}
     if not pairs:
         return {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        points, intervals = library.get_interval_estimates(
-            {f"{x} > {y}": arrays for (x, y), arrays in pairs.items()},
-            lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
-            reps=BOOTSTRAP_REPS, random_state=np.random.RandomState(seed))
-    return {(x, y): (float(points[f"{x} > {y}"][0]), float(intervals[f"{x} > {y}"][0, 0]),
-                     float(intervals[f"{x} > {y}"][1, 0])) for x, y in pairs}
+    return bootstrap(pairs, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
+                     seed)
 
 
 def report_lines(groups, against=None):

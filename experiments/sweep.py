@@ -884,10 +884,11 @@ def heldout_report(sweep, done, folder):
                                                                              settings)})
         if not groups:
             return []
-        peers = [name for name in groups if name not in {t.variant for t in sweep.trials}]
+        variants = [trial.variant for trial in sweep.trials]  # in the study file's order
+        peers = [name for name in groups if name not in variants]
         return [f"{sweep.name}: held-out scores at step {total_steps:,}",
                 *study_report.write_outputs(groups, os.path.join(folder, sweep.name),
-                                            against=[next(iter(groups)), *peers])]
+                                            against=[variants[0], *peers])]
     except ImportError as error:
         return [f"{sweep.name}: no held-out report: {error} (it needs the `plots` extra)"]
 
