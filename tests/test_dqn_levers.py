@@ -141,6 +141,12 @@ def test_late_learning_rate_known_answers(dqn):
     assert lr(149_999, 1e-4, 0, 150_000) == 1e-4, "decay_start 0: the rate never falls"
 
 
+def saved_learning_rates(run_dir):
+    """The optimizer's rate per parameter group in a run's resume.pt: that of its last update."""
+    resume = plumbing.read_verified(str(run_dir / "resume.pt"), "resume file")
+    return [group["lr"] for group in resume["optimizer"]["param_groups"]]
+
+
 def test_training_sets_the_falling_learning_rate(dqn, tmp_path, monkeypatch):
     """Each update uses the rate of its step: after the last update (step 300) it is 0, and a
     run stopped at step 200 and resumed gives the uninterrupted run's weights."""
@@ -159,8 +165,7 @@ def test_training_sets_the_falling_learning_rate(dqn, tmp_path, monkeypatch):
     monkeypatch.setattr(plumbing.RunFolder, "progress", progress)
     dqn.main(["--resume", str(tmp_path / "split")])
     assert same_weights(dqn, tmp_path / "split" / "last.pt", tmp_path / "whole" / "last.pt")
-    resume = plumbing.read_verified(str(tmp_path / "whole" / "resume.pt"), "resume file")
-    rates = [group["lr"] for group in resume["optimizer"]["param_groups"]]
+    rates = saved_learning_rates(tmp_path / "whole")
     assert rates == [0.0], f"the update at step 300 of 300 runs at rate 0, got {rates}"
 
 
@@ -170,8 +175,7 @@ def test_a_run_that_ends_before_the_decay_keeps_its_rate(dqn, tmp_path):
     assert [lr(step, 1e-4, 500, 300) for step in (0, 150, 300)] == [1e-4] * 3
     summary = dqn.main([*SMALL, "--runs-dir", str(tmp_path), "--run-name", "run",
                         "--total-steps", "300"])
-    resume = plumbing.read_verified(str(tmp_path / "run" / "resume.pt"), "resume file")
-    rates = [group["lr"] for group in resume["optimizer"]["param_groups"]]
+    rates = saved_learning_rates(tmp_path / "run")
     default = dqn.Args()
     assert summary["step"] == 300 and rates == [default.learning_rate], (
         f"a 300-step run with --lr-decay-start {default.lr_decay_start} ends at lr, got {rates}")
