@@ -117,6 +117,37 @@ def run_scores(folder, until=None, config=None):
     return scores
 
 
+def read_heldout(path, variants, seeds):
+    """{variant: runs} of `variants` from an earlier report's <study>_heldout.csv, only the runs
+    of `seeds` (named <variant>_s<seed>), scored as they were there; ValueError naming what is
+    missing (the file, a column, a variant or all of its seeds)."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as error:
+        raise ValueError(f"{path}: {error.strerror}") from None
+    missing = {"variant", "run", *SCORES} - set(rows[0] if rows else ())
+    if missing:
+        raise ValueError(f"{path}: not a held-out table (no column {', '.join(sorted(missing))})")
+    present = sorted({row["variant"] for row in rows})
+    groups = {}
+    for variant in variants:
+        if variant not in present:
+            raise ValueError(f"{path}: no variant {variant!r} (it holds {', '.join(present)})")
+        runs = [{"run": row["run"], **{score: number(row[score]) for score in SCORES}}
+                for row in rows if row["variant"] == variant
+                and row["run"].rsplit("_s", 1)[-1] in {str(seed) for seed in seeds}]
+        if not runs:
+            raise ValueError(f"{path}: variant {variant!r} has no run of seeds {seeds}")
+        groups[variant] = sorted(runs, key=lambda run: int(run["run"].rsplit("_s", 1)[-1]))
+    return groups
+
+
+def number(text):
+    """A score as write_outputs wrote it: '' is a missing checkpoint (None), 'nan' undefined."""
+    return None if text == "" else float(text)
+
+
 def score_table(groups, score):
     """{variant: (runs, 1) array} of one score, runs without it left out (rliable's layout)."""
     return {name: np.array([[run[score]] for run in runs if run.get(score) is not None

@@ -59,7 +59,8 @@ import trainer_plumbing as plumbing  # noqa: E402
 
 TRAINER = str(ROOT / "dqn_racer.py")
 SWEEP_KEYS = {"description", "runs", "seeds", "flags", "variants", "resources", "evaluation",
-              "figures", "peers"}
+              "figures", "peers", "compare"}
+COMPARE_KEYS = {"file", "variants"}
 RESOURCE_KEYS = {"threads", "gpus"}
 EVALUATION_KEYS = {"flags", "columns"}
 FIGURE_KEYS = {"out", "groups", "evaluations", "metric", "until", "smooth", "window", "title"}
@@ -105,6 +106,7 @@ class Sweep:
     columns: tuple
     figures: list
     peers: list = dataclasses.field(default_factory=list)  # folders of peers' runs
+    compared: dict = dataclasses.field(default_factory=dict)  # {variant: runs} of an earlier study
 
 
 # ---------------------------------------------------------------------------------------------
@@ -246,12 +248,37 @@ def load_sweep(path, runs_dir):
                          f"(<name>_s<seed> in the runs folder, e.g. experiments/sb3_peer.py's)")
     peer_folders = [os.path.join(runs_folder, f"{peer}_s{seed}") for peer in peers
                     for seed in seeds]
+    compared = load_compare(spec.get("compare"), variants, seeds, path)
     figures = spec.get("figures", [])
     if not isinstance(figures, list):
         raise SweepError(f"{path}: figures must be [[figures]] tables")
     for index, figure in enumerate(figures):
         check_figure(figure, variants, f"{path}: figure {index + 1}")
-    return Sweep(name, runs_folder, trials, tuple(columns), figures, peer_folders)
+    return Sweep(name, runs_folder, trials, tuple(columns), figures, peer_folders, compared)
+
+
+def load_compare(compare, variants, seeds, path):
+    """The runs a study is compared with instead of running them again: `compare = {file =
+    "results/<study>_heldout.csv", variants = [...]}`, the file relative to the project."""
+    if compare is None:
+        return {}
+    if not isinstance(compare, dict):
+        raise SweepError(f"{path}: 'compare' must be a table {{file = ..., variants = [...]}}")
+    check_keys(compare, COMPARE_KEYS, f"{path} compare")
+    file, names = compare.get("file"), compare.get("variants")
+    if not isinstance(file, str) or not file:
+        raise SweepError(f"{path}: compare needs file, an earlier report's <study>_heldout.csv")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise SweepError(f"{path}: compare needs variants, a list of that file's variant names")
+    if set(names) & set(variants):
+        raise SweepError(f"{path}: compare's {sorted(set(names) & set(variants))} is also a "
+                         f"variant of this study: rename one")
+    import study_report
+
+    try:
+        return study_report.read_heldout(os.path.join(ROOT, file), names, seeds)
+    except ValueError as error:
+        raise SweepError(f"{path}: compare: {error}") from None
 
 
 def differences(settings, saved):
@@ -864,8 +891,9 @@ def collect(sweeps, out_dir, say=print):
 
 
 def heldout_report(sweep, done, folder):
-    """study_report's held-out scores with rliable's interval estimates of the finished trials
-    and peers' runs: <name>_heldout.csv, <name>_rliable.png and the table's lines."""
+    """study_report's held-out scores with rliable's interval estimates of the finished trials,
+    peers' runs and the compared runs of an earlier study: <name>_heldout.csv, <name>_rliable.png
+    and the table's lines."""
     groups = {}
     total_steps = max(trial.settings["total_steps"] for trial in sweep.trials)
     runs = [(trial.variant, trial.folder, trial.settings) for trial in sweep.trials
@@ -886,9 +914,11 @@ def heldout_report(sweep, done, folder):
             return []
         variants = [trial.variant for trial in sweep.trials]  # in the study file's order
         peers = [name for name in groups if name not in variants]
+        groups.update(sweep.compared)  # the first compared variant is the default's arm
+        against = [*sweep.compared, *peers] if sweep.compared else [variants[0], *peers]
         return [f"{sweep.name}: held-out scores at step {total_steps:,}",
                 *study_report.write_outputs(groups, os.path.join(folder, sweep.name),
-                                            against=[variants[0], *peers])]
+                                            against=against)]
     except ImportError as error:
         return [f"{sweep.name}: no held-out report: {error} (it needs the `plots` extra)"]
 

@@ -3,6 +3,7 @@ does no work the second time; bad sweep files stop it before anything starts."""
 import csv
 import importlib.util
 import json
+import math
 import os
 import pathlib
 import signal
@@ -515,3 +516,72 @@ def test_a_trial_whose_folder_another_writer_holds_is_refused_at_once(tmp_path, 
     assert code == 2
     assert "in use" in sweep.last_words(trial.folder)
     assert sorted(os.listdir(trial.folder)) == ["lock", "sweep.log"]
+
+
+COMPARED = """\
+variant,run,laps_50k,laps_75k,laps_last,time_to_drive,steady
+base,base_s1,0.5,0.6,0.6,40000,1.0
+base,base_s2,0.7,0.8,0.8,30000,0.5
+base,base_s9,1.0,1.0,1.0,10000,1.0
+peer,peer_s1,0.1,,0.2,85000,nan
+"""
+
+
+def compare_study(tmp_path, compare):
+    table = write(tmp_path, "earlier_heldout.csv", COMPARED)
+    return write(tmp_path, "new.toml", 'seeds = [1, 2]\nflags = "--total-steps 75000"\n'
+                                       f'compare = {compare.replace("TABLE", table)}\n'
+                                       '[variants]\nnew = "--n-step 3"\n')
+
+
+def test_compare_reads_an_earlier_studys_runs_of_the_same_seeds(tmp_path, monkeypatch):
+    """A study compared with an earlier report's runs instead of running them again: only the
+    study's seeds are read (base_s9 is left out), the scores as written ('' a missing
+    checkpoint, nan undefined), and the first compared variant is the default the report's
+    probability of improvement is taken against."""
+    pytest.importorskip("rliable", reason="the held-out report needs the `plots` extra")
+    import study_report
+
+    monkeypatch.setattr(study_report, "BOOTSTRAP_REPS", 500)  # the report's 20,000 take minutes
+    spec = compare_study(tmp_path, '{file = "TABLE", variants = ["base", "peer"]}')
+    loaded = sweep.load_sweep(spec, str(tmp_path))
+    assert [run["run"] for run in loaded.compared["base"]] == ["base_s1", "base_s2"]
+    peer = loaded.compared["peer"][0]
+    assert peer["laps_75k"] is None and math.isnan(peer["steady"]) and peer["laps_last"] == 0.2
+    for trial, laps in zip(loaded.trials, (36, 32)):  # finished by hand, held-out scores cached
+        os.makedirs(trial.folder)
+        (pathlib.Path(trial.folder) / "config.json").write_text(json.dumps(trial.settings))
+        (pathlib.Path(trial.folder) / "summary.json").write_text(json.dumps({"step": 75_000}))
+        for label in ("step_50000", "last"):
+            (pathlib.Path(trial.folder) / f"heldout_{label}.json").write_text(json.dumps(
+                {"episodes": 40, "episodes_with_a_lap": laps}))
+    lines = sweep.heldout_report(loaded, set(loaded.trials), str(tmp_path / "out"))
+    with open(tmp_path / "out" / "new_heldout.csv") as f:
+        runs = [(row["variant"], row["run"], row["laps_last"]) for row in csv.DictReader(f)]
+    assert runs == [("new", "new_s1", "0.9"), ("new", "new_s2", "0.8"),
+                    ("base", "base_s1", "0.6"), ("base", "base_s2", "0.8"),
+                    ("peer", "peer_s1", "0.2")]
+    assert any(line.startswith("  P(new > base) = 0.88 [") for line in lines), (
+        "0.9 beats 0.6 and 0.8, 0.8 beats 0.6 and ties 0.8: 3.5 of 4 pairs")
+    assert any(line.startswith("  P(new > peer) = 1.00 [") for line in lines)
+
+
+@pytest.mark.parametrize("compare, message", [
+    ('{file = "nowhere.csv", variants = ["base"]}', r"compare: .*nowhere.csv: No such file"),
+    ('{file = "TABLE", variants = ["default"]}', r"no variant 'default' \(it holds base, peer\)"),
+    ('{file = "TABLE", variants = ["new"]}', r"compare's \['new'\] is also a variant"),
+    ('{file = "TABLE"}', r"compare needs variants"),
+    ('{file = "TABLE", variants = ["base"], seeds = [1]}', r"unknown key"),
+    ('"TABLE"', r"'compare' must be a table"),
+])
+def test_a_bad_compare_is_refused_naming_the_problem(tmp_path, compare, message):
+    with pytest.raises(sweep.SweepError, match=message):
+        sweep.load_sweep(compare_study(tmp_path, compare), str(tmp_path))
+
+
+def test_compare_refuses_a_variant_without_the_studys_seeds(tmp_path):
+    spec = compare_study(tmp_path, '{file = "TABLE", variants = ["base"]}')
+    text = pathlib.Path(spec).read_text().replace("seeds = [1, 2]", "seeds = [4, 5]")
+    pathlib.Path(spec).write_text(text)
+    with pytest.raises(sweep.SweepError, match=r"variant 'base' has no run of seeds \[4, 5\]"):
+        sweep.load_sweep(spec, str(tmp_path))
