@@ -122,6 +122,17 @@ def dqn(request):
     return module
 
 
+@pytest.fixture(scope="module")
+def local_ray():
+    """A Ray instance of two CPUs for one test module (the sweep's tests)."""
+    ray = pytest.importorskip("ray")
+    # "local": a new instance even where `ray start` left a cluster running (as the sweep does)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             logging_level="warning", _system_config={"worker_niceness": 0})
+    yield
+    ray.shutdown()
+
+
 @pytest.fixture(scope="session")
 def reference():
     """The project's own dqn_racer.py: the solutions, for exercises that build on others."""

@@ -39,15 +39,6 @@ groups = { A = "a", B = "b" }
 """
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    # "local": a new instance even where `ray start` left a cluster running (as the sweep does)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             logging_level="warning", _system_config={"worker_niceness": 0})
-    yield
-    ray.shutdown()
-
-
 def write(folder, name, text):
     path = folder / name
     path.write_text(text)

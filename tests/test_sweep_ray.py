@@ -54,15 +54,6 @@ def test_without_address_a_stale_cluster_file_still_starts_a_new_local_ray(monke
         shutil.rmtree(temp, ignore_errors=True)
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    # "local": a new instance even where `ray start` left a cluster running (as the sweep does)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             logging_level="warning", _system_config={"worker_niceness": 0})
-    yield
-    ray.shutdown()
-
-
 def sweep_file(tmp_path, text=ONE_TRIAL):
     path = tmp_path / "one.toml"
     path.write_text(text)
