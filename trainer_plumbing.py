@@ -94,7 +94,7 @@ PAPER_SETTINGS = (
     ("loss", "paper", "eq. (5) has no 1/2: its gradient jumps from 2 down to 1 where x crosses 1; "
      "Huber's is continuous", "tutorial.md#7-the-loss-eq-5-huber-and-not-quite-huber"),
     ("train_start", "line", "random starts put every curve in the replay from the start",
-     f"{RESULTS}#mixed-starts---train-start-mixed-seeds-3-and-1"),
+     f"{ARCHIVE}#mixed-starts---train-start-mixed-seeds-3-and-1"),
     ("x_bound", 0.8, "the paper's code ended an episode where R2's outer lane ends, not at the "
      "road's edge", "original_game.md B11"),
     ("total_steps", 300_000, "150k steps reach full laps on this CPU in about half an hour",
