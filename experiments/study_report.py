@@ -130,16 +130,17 @@ def read_heldout(path, variants, seeds):
     if missing:
         raise ValueError(f"{path}: not a held-out table (no column {', '.join(sorted(missing))})")
     present = sorted({row["variant"] for row in rows})
+    by_run = {row["run"]: row for row in rows}
     groups = {}
     for variant in variants:
         if variant not in present:
             raise ValueError(f"{path}: no variant {variant!r} (it holds {', '.join(present)})")
-        runs = [{"run": row["run"], **{score: number(row[score]) for score in SCORES}}
-                for row in rows if row["variant"] == variant
-                and row["run"].rsplit("_s", 1)[-1] in {str(seed) for seed in seeds}]
+        names = [f"{variant}_s{seed}" for seed in sorted(seeds)]  # the sweep's run names
+        runs = [{"run": name, **{score: number(by_run[name][score]) for score in SCORES}}
+                for name in names if name in by_run]
         if not runs:
             raise ValueError(f"{path}: variant {variant!r} has no run of seeds {seeds}")
-        groups[variant] = sorted(runs, key=lambda run: int(run["run"].rsplit("_s", 1)[-1]))
+        groups[variant] = runs
     return groups
 
 
