@@ -12,8 +12,8 @@ a full lap in 8 of 10, and the steadiness after it, the share of the later evalu
 Per variant the scores are summarised the way Agarwal et al. (2021, "Deep RL at the Edge of the
 Statistical Precipice") ask for few runs: the interquartile mean (IQM) over runs with a
 stratified bootstrap 95% interval, a performance profile (the share of runs scoring above each
-tau), and the probability of improvement of each variant's final weights over the first
-variant's (and the peers'). A run that never drove counts as taking its total steps plus one
+tau), and the probability of improvement of each variant's final weights and steadiness over
+the first variant's (and the peers'). A run that never drove counts as taking its total steps plus one
 evaluation period. rliable, matplotlib: the `plots` extra.
 """
 import argparse
@@ -37,6 +37,8 @@ SCORED_STEPS = (50_000, 75_000)
 DRIVES = 8  # of the 10 evaluation episodes: "it drives"
 SCORES = ("laps_50k", "laps_75k", "laps_last", "time_to_drive", "steady")
 BOOTSTRAP_REPS = 20_000
+# the scores where more is better, compared run against run (time to drive: fewer steps is)
+IMPROVED = {"laps_last": "laps more", "steady": "is steadier"}
 
 
 def heldout_path(folder, label):
@@ -196,8 +198,8 @@ def improvement_estimates(groups, against, score="laps_last", seed=0):
 
 def report_lines(groups, against=None):
     """Text table: per variant and score, the IQM [95% interval] and the runs' values; then the
-    probability of improvement of the final weights' laps over each of `against` (default: the
-    first variant, today's default)."""
+    probability of improvement of the final weights' laps and of steadiness over each of
+    `against` (default: the first variant, today's default)."""
     estimates = {score: interval_estimates(groups, score) for score in SCORES}
     lines = ["IQM over runs [stratified bootstrap 95% interval]; laps: share of 40 held-out "
              "diverse episodes with a full lap (seeds 200-239); time to drive: first evaluation "
@@ -215,12 +217,13 @@ def report_lines(groups, against=None):
                 "{:,.0f} [{:,.0f}, {:,.0f}]" if score == "time_to_drive"
                 else "{:.3f} [{:.3f}, {:.3f}]").format(*estimate)
             lines.append(f"  {score:14s} {text:28s} runs: {shown}")
-    improvements = improvement_estimates(groups, against or list(groups)[:1])
-    if improvements:
-        lines.append("probability of improvement, laps_last: P(a run of X laps more than one "
-                     "of Y) [95% interval]")
-    lines += [f"  P({x} > {y}) = {p:.2f} [{low:.2f}, {high:.2f}]"
-              for (x, y), (p, low, high) in improvements.items()]
+    for score, meaning in IMPROVED.items():
+        improvements = improvement_estimates(groups, against or list(groups)[:1], score)
+        if improvements:
+            lines.append(f"probability of improvement, {score}: P(a run of X {meaning} than one "
+                         f"of Y) [95% interval]")
+        lines += [f"  P({x} > {y}) = {p:.2f} [{low:.2f}, {high:.2f}]"
+                  for (x, y), (p, low, high) in improvements.items()]
     return lines, estimates
 
 

@@ -93,6 +93,19 @@ def test_probability_of_improvement_counts_pairs_of_runs():
         "the report compares each variant with the first")
 
 
+def test_report_compares_steadiness_run_against_run():
+    """Steadiness is compared as the final laps are: 1.0 and 1.0 against 1.0 and 0.5 are two ties
+    (a half each) and two wins, 3 of 4. Time to drive is not (fewer steps is better)."""
+    pytest.importorskip("rliable", reason="the interval estimates need the `plots` extra")
+    groups = {"base": [{"laps_last": 0.9, "steady": v} for v in (1.0, 0.5)],
+              "new": [{"laps_last": 0.9, "steady": v} for v in (1.0, 1.0)]}
+    lines, _ = study_report.report_lines(groups)
+    at = lines.index("probability of improvement, steady: P(a run of X is steadier than one "
+                     "of Y) [95% interval]")
+    assert lines[at + 1].startswith("  P(new > base) = 0.75 ["), lines[at:]
+    assert not any("time_to_drive:" in line for line in lines)
+
+
 def test_write_outputs_table_and_figure(tmp_path):
     pytest.importorskip("rliable", reason="the report's intervals need the `plots` extra")
     pytest.importorskip("matplotlib", reason="the report's figure needs the `plots` extra")
