@@ -259,26 +259,41 @@ def load_sweep(path, runs_dir):
 
 def load_compare(compare, variants, seeds, path):
     """The runs a study is compared with instead of running them again: `compare = {file =
-    "results/<study>_heldout.csv", variants = [...]}`, the file relative to the project."""
+    "results/<study>_heldout.csv", variants = [...]}`, the file relative to the project, or a
+    list of such tables whose runs of one variant are joined (a peer's seeds from two reports)."""
     if compare is None:
         return {}
-    if not isinstance(compare, dict):
-        raise SweepError(f"{path}: 'compare' must be a table {{file = ..., variants = [...]}}")
-    check_keys(compare, COMPARE_KEYS, f"{path} compare")
-    file, names = compare.get("file"), compare.get("variants")
-    if not isinstance(file, str) or not file:
-        raise SweepError(f"{path}: compare needs file, an earlier report's <study>_heldout.csv")
-    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
-        raise SweepError(f"{path}: compare needs variants, a list of that file's variant names")
-    if set(names) & set(variants):
-        raise SweepError(f"{path}: compare's {sorted(set(names) & set(variants))} is also a "
-                         f"variant of this study: rename one")
+    tables = compare if isinstance(compare, list) else [compare]
+    if not tables or not all(isinstance(table, dict) for table in tables):
+        raise SweepError(f"{path}: 'compare' must be a table {{file = ..., variants = [...]}} "
+                         f"or a list of them")
     import study_report
 
-    try:
-        return study_report.read_heldout(os.path.join(ROOT, file), names, seeds)
-    except ValueError as error:
-        raise SweepError(f"{path}: compare: {error}") from None
+    groups = {}
+    for table in tables:
+        check_keys(table, COMPARE_KEYS, f"{path} compare")
+        file, names = table.get("file"), table.get("variants")
+        if not isinstance(file, str) or not file:
+            raise SweepError(f"{path}: compare needs file, an earlier report's "
+                             f"<study>_heldout.csv")
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise SweepError(f"{path}: compare needs variants, a list of that file's variant "
+                             f"names")
+        if set(names) & set(variants):
+            raise SweepError(f"{path}: compare's {sorted(set(names) & set(variants))} is also a "
+                             f"variant of this study: rename one")
+        try:
+            read = study_report.read_heldout(os.path.join(ROOT, file), names, seeds)
+        except ValueError as error:
+            raise SweepError(f"{path}: compare: {error}") from None
+        for variant, runs in read.items():
+            twice = sorted({run["run"] for run in groups.get(variant, [])}
+                           & {run["run"] for run in runs})
+            if twice:
+                raise SweepError(f"{path}: compare: runs {', '.join(twice)} come from two of "
+                                 f"its files")
+            groups.setdefault(variant, []).extend(runs)
+    return groups
 
 
 def differences(settings, saved):

@@ -564,10 +564,27 @@ def test_compare_reads_an_earlier_studys_runs_of_the_same_seeds(tmp_path, monkey
     ('{file = "TABLE"}', r"compare needs variants"),
     ('{file = "TABLE", variants = ["base"], seeds = [1]}', r"unknown key"),
     ('"TABLE"', r"'compare' must be a table"),
+    ('[]', r"'compare' must be a table .* or a list of them"),
+    ('[{file = "TABLE", variants = ["base"]}, {file = "TABLE", variants = ["base"]}]',
+     r"compare: runs base_s1, base_s2 come from two of its files"),
 ])
 def test_a_bad_compare_is_refused_naming_the_problem(tmp_path, compare, message):
     with pytest.raises(sweep.SweepError, match=message):
         sweep.load_sweep(compare_study(tmp_path, compare), str(tmp_path))
+
+
+def test_compare_joins_one_variants_runs_from_two_reports(tmp_path):
+    """A peer's seeds 1-2 from one report and seed 3 from another make one arm, in that order."""
+    later = write(tmp_path, "later_heldout.csv", COMPARED.splitlines()[0] + "\n"
+                  "peer,peer_s3,0.2,0.3,0.4,70000,1.0\n")
+    spec = compare_study(tmp_path, '[{file = "TABLE", variants = ["base", "peer"]}, '
+                                   f'{{file = "{later}", variants = ["peer"]}}]')
+    text = pathlib.Path(spec).read_text().replace("seeds = [1, 2]", "seeds = [1, 2, 3]")
+    pathlib.Path(spec).write_text(text)
+    loaded = sweep.load_sweep(spec, str(tmp_path))
+    assert list(loaded.compared) == ["base", "peer"]
+    assert [run["run"] for run in loaded.compared["peer"]] == ["peer_s1", "peer_s3"]
+    assert loaded.compared["peer"][1]["laps_last"] == 0.4
 
 
 def test_compare_refuses_a_variant_without_the_studys_seeds(tmp_path):
