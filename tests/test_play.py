@@ -26,8 +26,7 @@ NOOP, FASTER, RIGHT_FASTER, SLOWER = 8, 6, 3, 7  # the "9" set's indices
 
 # `python -m sim.play ... --record` with a script that posts key events to pygame's queue after
 # the given step (1-based); gymnasium's play loop reads the queue after each step, so each post
-# changes the action of the next step. "interrupt" raises SIGINT in the main thread, as Ctrl-C
-# does.
+# changes the action of the next step. "interrupt" sends this process SIGINT, as Ctrl-C does.
 DRIVER = """
 import json, os, signal, sys
 os.environ["SDL_VIDEODRIVER"] = "dummy"
@@ -46,7 +45,7 @@ def script(*transition):
         if kind == "quit":
             pygame.event.post(pygame.event.Event(pygame.QUIT))
         elif kind == "interrupt":
-            signal.raise_signal(signal.SIGINT)  # to this thread: os.kill may pick another
+            os.kill(os.getpid(), signal.SIGINT)
         else:
             event = pygame.KEYDOWN if kind == "down" else pygame.KEYUP
             pygame.event.post(pygame.event.Event(event, key=KEY[key]))
