@@ -287,8 +287,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     groups = {}
     for folder in args.runs:
-        name = os.path.basename(os.path.normpath(folder)).rsplit("_s", 1)[0]
-        groups.setdefault(name, []).append({"run": folder, **run_scores(folder, args.until)})
+        run = os.path.basename(os.path.normpath(folder))  # as the sweep's report names it
+        groups.setdefault(run.rsplit("_s", 1)[0], []).append({"run": run,
+                                                             **run_scores(folder, args.until)})
     print("\n".join(write_outputs(groups, args.out)))
 
 

@@ -121,3 +121,18 @@ def test_write_outputs_table_and_figure(tmp_path):
     assert [row["run"] for row in table] == ["a_s1", "a_s2", "a_s3", "b_s1"]
     assert any("laps_last" in line and "0.500 [" in line and "runs: 0.250, 0.500, 0.750" in line
                for line in lines), "the IQM of three runs is their mean, with the runs beside it"
+
+
+def test_the_command_names_runs_as_the_sweep_does_so_compare_reads_them(tmp_path):
+    """study_report.py's table names a run by its folder (peer_s4, not the path given), as the
+    sweep's report does, so a later study's `compare` finds its seeds."""
+    pytest.importorskip("rliable", reason="the report's intervals need the `plots` extra")
+    pytest.importorskip("matplotlib", reason="the report's figure needs the `plots` extra")
+    for seed, last in ((4, 34), (5, 33)):
+        make_run(tmp_path / f"peer_s{seed}", [0] * 10 + [8] * 5,
+                 {"step_50000": 8, "step_75000": 6, "last": last})
+    study_report.main([str(tmp_path / "peer_s4"), str(tmp_path / "peer_s5") + "/",
+                       "--out", str(tmp_path / "later")])
+    groups = study_report.read_heldout(str(tmp_path / "later_heldout.csv"), ["peer"], [4, 5])
+    assert [run["run"] for run in groups["peer"]] == ["peer_s4", "peer_s5"]
+    assert [run["laps_last"] for run in groups["peer"]] == [34 / 40, 33 / 40]
