@@ -13,8 +13,8 @@ Per variant the scores are summarised the way Agarwal et al. (2021, "Deep RL at 
 Statistical Precipice") ask for few runs: the interquartile mean (IQM) over runs with a
 stratified bootstrap 95% interval, a performance profile (the share of runs scoring above each
 tau), and the probability of improvement of each variant's final weights and steadiness over
-the first variant's (and the peers'). A run that never drove counts as taking its total steps plus one
-evaluation period. rliable, matplotlib: the `plots` extra.
+the first variant's (and the peers'). A run that never drove counts as taking its total steps
+plus one evaluation period. rliable, matplotlib: the `plots` extra.
 """
 import argparse
 import contextlib
